@@ -1,0 +1,1 @@
+"""Training side (PyTorch): GIN + BatchNorm + GSAP and baseline poolings."""

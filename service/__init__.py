@@ -1,0 +1,1 @@
+"""ZeroMQ request/reply service (``vpr-serve``) and its client. Never imports torch."""
