@@ -1,0 +1,75 @@
+"""Dataset readers: our simulator's format, SYNTHIA-SEQS and X-View AirSim, all torch-free.
+
+Each reader lists its frames at construction (no image decoded) and returns ``vpr.runtime.frame.Frame``
+records on indexing, so the rest of the project never sees a source's encoding::
+
+    from vpr.runtime.readers import open_dataset
+
+    ds = open_dataset("data/town", place_spacing=20.0)   # keyword arguments go to the reader
+    night = ds.select(conditions={"night"}, cameras={"forward"})
+    frame = night[0]
+
+``open_dataset`` recognises a folder by its layout (``docs/formats.md``):
+
+- ours (``graphvpr-sim``): ``dataset.json`` and ``manifest.csv`` -> ``SimDataset``;
+- SYNTHIA-SEQS: ``RGB/Stereo_*/Omni_*`` in the folder or in its ``SYNTHIA-SEQS-*`` sub-folders
+  -> ``SynthiaDataset``;
+- X-View AirSim: ``RGB/<cam>/rgb_*.png`` and a ``waypoints*.csv`` -> ``AirsimDataset``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from vpr.runtime.readers.airsim import AirsimDataset
+from vpr.runtime.readers.base import Dataset, FrameRecord
+from vpr.runtime.readers.sim import SimDataset
+from vpr.runtime.readers.synthia import SynthiaDataset, find_sequences
+
+_KNOWN = (
+    "ours (graphvpr-sim: dataset.json + manifest.csv), "
+    "SYNTHIA-SEQS (RGB/Stereo_*/Omni_* in the folder or in SYNTHIA-SEQS-* sub-folders), "
+    "X-View AirSim (RGB/<cam>/rgb_*.png + waypoints*.csv)"
+)
+
+
+def detect_format(path: str | Path) -> type[Dataset]:
+    """The reader class for the folder ``path``; ``FileNotFoundError`` / ``ValueError`` if it is none of
+    the known formats (the message lists them and what was looked for)."""
+    root = Path(path)
+    if not root.exists():
+        raise FileNotFoundError(f"dataset folder not found: {root}; readable formats: {_KNOWN}")
+    if not root.is_dir():
+        raise ValueError(f"{root} is not a folder; a dataset is a folder in one of the formats {_KNOWN}")
+    if (root / "dataset.json").is_file() or (root / "manifest.csv").is_file():
+        return SimDataset  # with only one of the two, SimDataset says which one is missing
+    if find_sequences(root):
+        return SynthiaDataset
+    rgb = root / "RGB"
+    has_airsim_rgb = rgb.is_dir() and any(rgb.glob("*/rgb_*.png"))
+    has_waypoints = any(root.glob("waypoints*.csv"))
+    if has_airsim_rgb and has_waypoints:
+        return AirsimDataset
+    hint = ""
+    if has_airsim_rgb:
+        hint = " (found RGB/<cam>/rgb_*.png but no waypoints*.csv: an AirSim folder needs its waypoints)"
+    raise ValueError(f"{root} is not a dataset in a format I know{hint}; looked for: {_KNOWN}")
+
+
+def open_dataset(path: str | Path, **kw: Any) -> Dataset:
+    """Open the dataset folder ``path`` with the reader of its format; ``kw`` go to that reader
+    (``cameras`` and ``place_spacing`` for SYNTHIA, ``place_spacing`` for AirSim)."""
+    cls = detect_format(path)
+    return cls(Path(path), **kw)
+
+
+__all__ = [
+    "AirsimDataset",
+    "Dataset",
+    "FrameRecord",
+    "SimDataset",
+    "SynthiaDataset",
+    "detect_format",
+    "open_dataset",
+]

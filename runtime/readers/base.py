@@ -1,0 +1,297 @@
+"""The reader base: ``FrameRecord`` (one frame's metadata and file paths) and ``Dataset``.
+
+A ``Dataset`` lists its frames once, at construction, from a manifest or a folder listing, without
+decoding any image: ``len(ds)``, ``ds.records`` and ``ds.select(...)`` are cheap. ``ds[i]`` reads that
+frame's images and returns a ``vpr.runtime.frame.Frame``.
+
+The helpers at the bottom are shared by every reader: ``read_image`` (``cv2.imread`` with
+``IMREAD_UNCHANGED`` plus checks of bit depth, channels and size, each error naming the file),
+``check_same_shape``, ``depth_to_metres``, ``bgr_to_rgb``, ``scaled_intrinsics`` and ``parse_numbers``.
+"""
+
+from __future__ import annotations
+
+import abc
+import copy
+import math
+import operator
+from collections.abc import Collection, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+import cv2
+import numpy as np
+
+from vpr.runtime.frame import Frame, FrameMeta, Intrinsics
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One frame, as listed by a dataset: its metadata and where its files are; no pixels.
+
+    ``pose`` is the camera-to-world matrix as 16 numbers in row-major order (a tuple, so records stay
+    immutable), or ``None`` where the source has no pose for this frame. ``intrinsics`` and ``size``
+    (width, height) are set where the source states them per frame (our manifest); ``None`` means the
+    reader derives the intrinsics from the size of the image it reads.
+    """
+
+    meta: FrameMeta
+    rgb: Path
+    depth: Path
+    labels: Path | None = None
+    pose: tuple[float, ...] | None = None
+    intrinsics: Intrinsics | None = None
+    size: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        if self.pose is not None and len(self.pose) != 16:
+            raise ValueError(f"a pose is 16 numbers (a row-major 4x4 matrix), got {len(self.pose)} for {self.rgb}")
+
+    def pose_matrix(self) -> np.ndarray | None:
+        """The pose as a (4, 4) float64 camera-to-world matrix, or ``None``."""
+        if self.pose is None:
+            return None
+        return np.array(self.pose, dtype=np.float64).reshape(4, 4)
+
+
+class Dataset(abc.ABC):
+    """A sequence of frames read from disk. Subclasses list the records and implement ``load``.
+
+    ``ds[i]`` returns a ``Frame`` (negative indices count from the end), iterating yields every frame
+    in record order, and ``select`` narrows the dataset down by condition, camera and sequence.
+    """
+
+    #: Short name of the on-disk format, printed by ``vpr-data info``.
+    format_name: ClassVar[str] = ""
+
+    def __init__(self, root: str | Path, records: Iterable[FrameRecord]) -> None:
+        self.root = Path(root)
+        self._records: tuple[FrameRecord, ...] = tuple(records)
+
+    # ---------------------------------------------------------------- listing
+    @property
+    def records(self) -> tuple[FrameRecord, ...]:
+        """Every frame's record, in dataset order."""
+        return self._records
+
+    @property
+    def sequences(self) -> tuple[str, ...]:
+        """The sequence names present, sorted."""
+        return _distinct(r.meta.sequence for r in self._records)
+
+    @property
+    def conditions(self) -> tuple[str, ...]:
+        """The conditions present, sorted (``""`` for a source without conditions)."""
+        return _distinct(r.meta.condition for r in self._records)
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """The camera names present, sorted."""
+        return _distinct(r.meta.camera for r in self._records)
+
+    def __len__(self) -> int:
+        return len(self._records)
+
+    def __getitem__(self, i: int) -> Frame:
+        try:
+            k = operator.index(i)
+        except TypeError:
+            name = type(self).__name__
+            raise TypeError(f"{name} indices must be integers, got {type(i).__name__}") from None
+        n = len(self._records)
+        if not -n <= k < n:
+            raise IndexError(f"frame index {k} out of range for a dataset of {n} frames")
+        return self.load(self._records[k])
+
+    def __iter__(self) -> Iterator[Frame]:
+        for record in self._records:
+            yield self.load(record)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({str(self.root)!r}, {len(self)} frames)"
+
+    @abc.abstractmethod
+    def load(self, record: FrameRecord) -> Frame:
+        """Read one record's images and return the ``Frame``."""
+
+    # ---------------------------------------------------------------- selection
+    def select(
+        self,
+        conditions: Collection[str] | None = None,
+        cameras: Collection[str] | None = None,
+        sequences: Collection[str] | None = None,
+    ) -> Dataset:
+        """A dataset of the same kind holding only the frames whose condition, camera and sequence are
+        in the given collections (``None`` keeps all; a single string counts as one value).
+
+        Raises ``ValueError`` for a value this dataset does not have, listing the values it has.
+        """
+        wanted = {
+            "condition": _as_set(conditions),
+            "camera": _as_set(cameras),
+            "sequence": _as_set(sequences),
+        }
+        existing = {"condition": self.conditions, "camera": self.cameras, "sequence": self.sequences}
+        for key, values in wanted.items():
+            if values is None:
+                continue
+            unknown = sorted(values - set(existing[key]))
+            if unknown:
+                have = ", ".join(repr(v) for v in existing[key]) or "none"
+                raise ValueError(
+                    f"unknown {key}{'s' if len(unknown) > 1 else ''} {', '.join(repr(u) for u in unknown)} "
+                    f"in {self.root}; the {key}s it has: {have}"
+                )
+        keep = [
+            r
+            for r in self._records
+            if all(values is None or getattr(r.meta, key) in values for key, values in wanted.items())
+        ]
+        out = copy.copy(self)
+        out._records = tuple(keep)
+        return out
+
+
+def _distinct(values: Iterable[str]) -> tuple[str, ...]:
+    return tuple(sorted(set(values)))
+
+
+def _as_set(values: Collection[str] | None) -> set[str] | None:
+    if values is None:
+        return None
+    if isinstance(values, str):
+        return {values}
+    out = set(values)
+    bad = [v for v in out if not isinstance(v, str)]
+    if bad:
+        raise TypeError(f"selection values must be strings, got {bad!r}")
+    return out
+
+
+# -------------------------------------------------------------------- image helpers
+_BIT_DEPTHS = {np.dtype(np.uint8): 8, np.dtype(np.uint16): 16}
+
+
+def _bit_depth_name(dtype: np.dtype) -> str:
+    bits = _BIT_DEPTHS.get(np.dtype(dtype))
+    return f"{bits}-bit" if bits is not None else f"dtype {dtype}"
+
+
+def _channels(image: np.ndarray) -> int:
+    return 1 if image.ndim == 2 else int(image.shape[2])
+
+
+def _size_text(image: np.ndarray) -> str:
+    return f"{image.shape[1]}x{image.shape[0]}"
+
+
+def read_image(
+    path: str | Path,
+    *,
+    what: str,
+    bit_depth: int,
+    channels: Collection[int],
+    size: tuple[int, int] | None = None,
+) -> np.ndarray:
+    """Read an image with ``cv2.IMREAD_UNCHANGED`` (so 16-bit PNGs stay 16-bit; colour is BGR) and check it.
+
+    ``what`` names the image in messages ("depth", "labels", ...); ``bit_depth`` is 8 or 16;
+    ``channels`` the accepted channel counts (1 means a 2-D array); ``size`` an expected
+    ``(width, height)``. Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming the
+    file for an undecodable one, the wrong bit depth, the wrong channel count or the wrong size.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} image not found: {path}")
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ValueError(f"could not decode {what} image {path} (not an image file, or corrupt)")
+    expected_dtype = {8: np.dtype(np.uint8), 16: np.dtype(np.uint16)}[bit_depth]
+    if image.dtype != expected_dtype:
+        raise ValueError(
+            f"wrong bit depth for {what} image {path}: expected {bit_depth}-bit, found {_bit_depth_name(image.dtype)}"
+        )
+    found = _channels(image)
+    if found not in channels:
+        accepted = " or ".join(str(c) for c in sorted(channels))
+        raise ValueError(f"wrong number of channels in {what} image {path}: expected {accepted}, found {found}")
+    if size is not None and (image.shape[1], image.shape[0]) != tuple(size):
+        raise ValueError(
+            f"wrong size of {what} image {path}: expected {size[0]}x{size[1]} (width x height), "
+            f"found {_size_text(image)}"
+        )
+    return image
+
+
+def check_same_shape(first: tuple[str, Path, np.ndarray], second: tuple[str, Path, np.ndarray]) -> None:
+    """Raise ``ValueError`` naming both files when two images of one frame differ in width or height.
+
+    Each argument is ``(what, path, image)``, e.g. ``("depth", path, array)``.
+    """
+    (a_name, a_path, a), (b_name, b_path, b) = first, second
+    if a.shape[:2] != b.shape[:2]:
+        raise ValueError(
+            f"{a_name} and {b_name} of different shapes: {a_path} is {_size_text(a)}, "
+            f"{b_path} is {_size_text(b)} (width x height)"
+        )
+
+
+def bgr_to_rgb(image: np.ndarray) -> np.ndarray:
+    """OpenCV's BGR (or BGRA, alpha dropped) -> a contiguous RGB array."""
+    assert image.ndim == 3 and image.shape[2] in (3, 4), image.shape
+    return np.ascontiguousarray(image[:, :, 2::-1])
+
+
+def depth_to_metres(raw: np.ndarray, metres_per_unit: float) -> np.ndarray:
+    """Integer depth -> float32 metres, with 0 (no reading) as NaN. A multi-channel image uses channel 0."""
+    if raw.ndim == 3:
+        raw = raw[:, :, 0]
+    depth = raw.astype(np.float32) * np.float32(metres_per_unit)
+    depth[raw == 0] = np.nan
+    return depth
+
+
+def scaled_intrinsics(base: Intrinsics, base_size: tuple[int, int], size: tuple[int, int]) -> Intrinsics:
+    """``base`` holds at ``base_size`` (width, height); scale it to an image of ``size``.
+
+    Every parameter is multiplied by the ratio of the sizes (``cx' = cx * w' / w``), as
+    ``Intrinsics.scaled`` does, which is what resizing the whole image does to a pinhole camera.
+    """
+    if tuple(size) == tuple(base_size):
+        return base
+    return base.scaled(size[0] / base_size[0], size[1] / base_size[1])
+
+
+def parse_numbers(fields: Sequence[str], count: int, where: str) -> tuple[float, ...]:
+    """Parse exactly ``count`` finite numbers; ``ValueError`` mentioning ``where`` otherwise."""
+    if len(fields) != count:
+        raise ValueError(f"{where}: expected {count} numbers, found {len(fields)}")
+    out = []
+    for k, text in enumerate(fields):
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"{where}: number {k + 1} of {count} is not a number: {text!r}") from None
+        if not math.isfinite(value):
+            raise ValueError(f"{where}: number {k + 1} of {count} is not finite: {text!r}")
+        out.append(value)
+    return tuple(out)
+
+
+def frame_from_parts(
+    record: FrameRecord,
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    labels: np.ndarray | None,
+    intrinsics: Intrinsics,
+) -> Frame:
+    """Assemble the ``Frame`` of a record from decoded images."""
+    return Frame(
+        rgb=rgb,
+        depth=depth,
+        labels=labels,
+        intrinsics=intrinsics,
+        pose=record.pose_matrix(),
+        meta=record.meta,
+    )
