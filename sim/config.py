@@ -1,0 +1,244 @@
+"""Configuration of the synthetic world: frozen dataclasses with their defaults, and named presets.
+
+A dataset is fully determined by a ``SimConfig`` (which includes the seed): the same config writes the
+same bytes. ``PRESETS`` holds the named ones the CLI offers (``vpr-sim --preset``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+
+#: Appearance conditions. Each traversal of the route is driven under one of them.
+CONDITIONS = ("day", "dawn", "night", "fog")
+#: Seasons change the vegetation (foliage colour and size, bare trees in winter) and the ground.
+SEASONS = ("spring", "summer", "autumn", "winter")
+#: Cameras on the vehicle: forward, left (90 degrees to the left, as SYNTHIA's Omni_L) and an aerial
+#: camera looking straight down from above the vehicle (as AirSim's downward view).
+CAMERAS = ("forward", "left", "down")
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """How one condition lights and colours the world (colours are linear RGB in [0, 1])."""
+
+    sun_elevation_deg: float
+    sun_azimuth_deg: float
+    sun_color: tuple[float, float, float]
+    ambient: tuple[float, float, float]
+    sky_zenith: tuple[float, float, float]
+    sky_horizon: tuple[float, float, float]
+    shadows: bool = True
+    fog_distance: float = math.inf  # metres at which fog leaves 1/e of the surface colour
+    fog_color: tuple[float, float, float] = (0.7, 0.7, 0.7)
+    lamps_on: bool = False
+    lit_windows: float = 0.0  # fraction of windows lit from inside
+    noise_sigma: float = 1.5  # sensor noise, in 8-bit grey levels
+    exposure: float = 1.0
+
+
+LIGHTING: dict[str, Lighting] = {
+    "day": Lighting(
+        sun_elevation_deg=55.0,
+        sun_azimuth_deg=35.0,
+        sun_color=(1.05, 1.0, 0.92),
+        ambient=(0.32, 0.36, 0.45),
+        sky_zenith=(0.25, 0.45, 0.85),
+        sky_horizon=(0.7, 0.8, 0.95),
+    ),
+    "dawn": Lighting(
+        sun_elevation_deg=7.0,
+        sun_azimuth_deg=100.0,
+        sun_color=(1.1, 0.6, 0.3),
+        ambient=(0.2, 0.18, 0.25),
+        sky_zenith=(0.25, 0.3, 0.55),
+        sky_horizon=(0.95, 0.6, 0.35),
+        noise_sigma=2.5,
+        exposure=1.1,
+    ),
+    "night": Lighting(
+        sun_elevation_deg=-30.0,
+        sun_azimuth_deg=0.0,
+        sun_color=(0.0, 0.0, 0.0),
+        ambient=(0.025, 0.03, 0.05),
+        sky_zenith=(0.005, 0.008, 0.02),
+        sky_horizon=(0.03, 0.03, 0.05),
+        shadows=False,
+        lamps_on=True,
+        lit_windows=0.35,
+        noise_sigma=5.0,
+        exposure=0.75,
+    ),
+    "fog": Lighting(
+        sun_elevation_deg=40.0,
+        sun_azimuth_deg=60.0,
+        sun_color=(0.15, 0.15, 0.15),
+        ambient=(0.55, 0.56, 0.58),
+        sky_zenith=(0.72, 0.73, 0.75),
+        sky_horizon=(0.72, 0.73, 0.75),
+        shadows=False,
+        fog_distance=22.0,
+        fog_color=(0.72, 0.73, 0.75),
+        noise_sigma=2.0,
+    ),
+}
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The pinhole cameras on the vehicle (all cameras share intrinsics)."""
+
+    width: int = 320
+    height: int = 240
+    hfov_deg: float = 90.0
+    mount_height: float = 1.6  # metres above the road, forward and left cameras
+    down_altitude: float = 40.0  # metres above the road, the aerial camera
+
+    def intrinsics(self) -> tuple[float, float, float, float]:
+        fx = (self.width / 2) / math.tan(math.radians(self.hfov_deg) / 2)
+        return (fx, fx, self.width / 2, self.height / 2)
+
+
+@dataclass(frozen=True)
+class DepthSensor:
+    """A depth sensor as a robot has one: limited range, noise growing with distance, holes.
+
+    Noise is Gaussian with ``sigma = noise_floor + noise_k * z**2`` (the quadratic growth of stereo and
+    structured-light sensors). Holes: each pixel drops out with a probability growing with distance and
+    with the grazing angle of the surface, in blobs of ``hole_block`` pixels; glass gives no reading.
+    """
+
+    max_range: float = 50.0
+    noise_floor: float = 0.002
+    noise_k: float = 5e-4
+    dropout: float = 0.01
+    dropout_far: float = 0.15  # extra dropout probability at max_range (quadratic in z / max_range)
+    dropout_grazing: float = 0.2  # extra dropout probability for surfaces seen edge-on
+    hole_block: int = 6
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """The street grid and what stands along it."""
+
+    block: float = 64.0  # distance between street centre lines, metres
+    road_width: float = 11.0
+    sidewalk_width: float = 3.5
+    kerb_height: float = 0.15
+    lane_offset: float = 2.2  # the vehicle drives this far right of the centre line
+    corner_radius: float = 9.0
+    building_height: tuple[float, float] = (6.0, 30.0)
+    building_frontage: tuple[float, float] = (8.0, 24.0)
+    park_fraction: float = 0.18  # block sides that are parks (hedges, trees, benches) not buildings
+    parking_occupancy: float = 0.5  # chance a kerbside parking slot holds a car, per traversal
+    pedestrians_per_100m: float = 6.0
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything that determines a dataset."""
+
+    preset: str = "custom"
+    seed: int = 0
+    num_places: int = 4
+    place_spacing: float = 10.0  # metres of route per place (paper: 10 m AirSim, 20 m SYNTHIA)
+    frame_step: float = 2.5  # metres of route between consecutive frames
+    conditions: tuple[str, ...] = ("day", "night")
+    seasons: tuple[str, ...] = ("summer", "autumn")  # one per traversal (cycled if shorter)
+    cameras: tuple[str, ...] = ("forward", "left")
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    depth: DepthSensor = field(default_factory=DepthSensor)
+    world: WorldConfig = field(default_factory=WorldConfig)
+
+    def __post_init__(self) -> None:
+        _check_names("condition", self.conditions, CONDITIONS)
+        _check_names("season", self.seasons, SEASONS)
+        _check_names("camera", self.cameras, CAMERAS)
+        if not self.conditions:
+            raise ValueError("at least one condition (traversal) is needed")
+        if not self.cameras:
+            raise ValueError("at least one camera is needed")
+        if not self.seasons:
+            raise ValueError("at least one season is needed")
+        if self.num_places < 1:
+            raise ValueError(f"num_places must be at least 1, got {self.num_places}")
+        if not (self.place_spacing > 0 and self.frame_step > 0):
+            raise ValueError("place_spacing and frame_step must be positive metres")
+        if self.frame_step > self.place_spacing:
+            raise ValueError(
+                f"frame_step {self.frame_step} m exceeds place_spacing {self.place_spacing} m: "
+                "some places would get no frame"
+            )
+        if self.camera.width < 8 or self.camera.height < 8:
+            raise ValueError(f"image size {self.camera.width}x{self.camera.height} is too small (8x8 at least)")
+
+    @property
+    def route_length(self) -> float:
+        return self.num_places * self.place_spacing
+
+    @property
+    def frames_per_traversal(self) -> int:
+        return round(self.route_length / self.frame_step)
+
+    @property
+    def num_frames(self) -> int:
+        return self.frames_per_traversal * len(self.conditions) * len(self.cameras)
+
+    def traversals(self) -> list[Traversal]:
+        """One traversal per condition, in order; seasons cycle through ``seasons``."""
+        return [
+            Traversal(index=i, condition=c, season=self.seasons[i % len(self.seasons)])
+            for i, c in enumerate(self.conditions)
+        ]
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Traversal:
+    """One drive along the route: its condition, season and (through ``index``) its changes."""
+
+    index: int
+    condition: str
+    season: str
+
+    @property
+    def name(self) -> str:
+        return f"t{self.index:02d}-{self.condition}-{self.season}"
+
+
+def _check_names(what: str, given: tuple[str, ...], valid: tuple[str, ...]) -> None:
+    bad = [g for g in given if g not in valid]
+    if bad:
+        raise ValueError(f"unknown {what} {', '.join(map(repr, bad))}; valid: {', '.join(valid)}")
+
+
+PRESETS: dict[str, SimConfig] = {
+    # Seconds, for tests: 4 places, 2 traversals (day, night), forward + left.
+    "tiny": SimConfig(preset="tiny", num_places=4, frame_step=5.0),
+    # A few thousand frames: 40 places x 10 frames x 4 conditions x 2 cameras = 3,200.
+    "small": SimConfig(
+        preset="small",
+        num_places=40,
+        frame_step=1.0,
+        conditions=("dawn", "day", "night", "fog"),
+        seasons=("spring", "summer", "autumn", "winter"),
+    ),
+    # Like the paper's Table 1: 100 places, 10,000 frames (1,250 per traversal and camera). The
+    # traversals mirror its SYNTHIA choice (Dawn, Summer, Night, Fog).
+    "paper": SimConfig(
+        preset="paper",
+        num_places=100,
+        frame_step=0.8,
+        conditions=("dawn", "day", "night", "fog"),
+        seasons=("spring", "summer", "autumn", "winter"),
+    ),
+}
+
+
+def preset(name: str, **overrides: object) -> SimConfig:
+    """A named preset, with fields replaced by ``overrides`` (for example ``seed=1``)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
+    return replace(PRESETS[name], **overrides)
