@@ -95,8 +95,10 @@ class CameraConfig:
     down_altitude: float = 40.0  # metres above the road, the aerial camera
 
     def intrinsics(self) -> tuple[float, float, float, float]:
+        """(fx, fy, cx, cy) in OpenCV's convention: pixel (col, row) has its centre at (col, row), so the
+        principal point of a centred lens is ((W - 1) / 2, (H - 1) / 2)."""
         fx = (self.width / 2) / math.tan(math.radians(self.hfov_deg) / 2)
-        return (fx, fx, self.width / 2, self.height / 2)
+        return (fx, fx, (self.width - 1) / 2, (self.height - 1) / 2)
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,8 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 from importlib.metadata import PackageNotFoundError, version
@@ -78,7 +80,7 @@ def generate_dataset(
             rows.extend(_render_job(job))
             bar.update(job.stop - job.start)
     else:
-        with mp.get_context("spawn").Pool(workers) as pool:
+        with _one_thread_per_worker(), mp.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
             for chunk in pool.imap_unordered(_render_job, jobs):
                 rows.extend(chunk)
                 bar.update(len(chunk))
@@ -87,6 +89,29 @@ def generate_dataset(
     _write_manifest(out / "manifest.csv", rows)
     _write_json(out / "dataset.json", _dataset_json(config, complete=True))
     return out
+
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextmanager
+def _one_thread_per_worker() -> Iterator[None]:
+    """Workers are started with their math libraries on one thread each: the processes already use
+    every core, and BLAS threads on top of them oversubscribe it (measured: twice the CPU per frame)."""
+    saved = {k: os.environ.get(k) for k in THREAD_VARS}
+    os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _init_worker() -> None:
+    cv2.setNumThreads(1)
 
 
 def _prepare_output(out: Path) -> None:

@@ -45,7 +45,7 @@ class Renderer:
         self.engine: RayEngine = make_engine(engine, scene.mesh.triangles)
         cam = config.camera
         fx, fy, cx, cy = cam.intrinsics()
-        u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+        u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))  # pixel centres, OpenCV convention
         d = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1).reshape(-1, 3)
         norm = np.linalg.norm(d, axis=1, keepdims=True)
         self._dirs_cam = (d / norm).astype(np.float32)  # unit rays in camera axes
