@@ -1,0 +1,253 @@
+"""Graph datasets: the graphs of every frame of a dataset, in one ``.npz`` file (format
+``graphvpr-graphs``, version 1; specified in ``docs/graph-contract.md``), and their Table-1 summary.
+
+``build_graph_dataset(dataset, out, config)`` builds them in parallel over processes with a progress
+bar and returns the file it wrote; ``GraphDataset.load(path)`` reads it back (``allow_pickle=False``:
+nothing in the file is executable).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from vpr.runtime.classes import class_table_json
+from vpr.runtime.graph import GraphConfig, SceneGraph, build_graph, feature_names
+from vpr.runtime.readers import Dataset, open_dataset
+
+FORMAT_NAME = "graphvpr-graphs"
+FORMAT_VERSION = 1
+CHUNK = 32
+
+
+@dataclass(frozen=True)
+class GraphRecord:
+    """Which frame a graph comes from."""
+
+    place: int
+    sequence: str
+    condition: str
+    camera: str
+    frame_index: int
+    source: str
+
+
+def graph_of_frame(dataset: Dataset, i: int, config: GraphConfig) -> tuple[SceneGraph, GraphRecord]:
+    frame = dataset[i]
+    if frame.labels is None:
+        raise ValueError(f"{frame.meta.source}: the frame has no label image; graphs need labels (or a segmenter)")
+    g = build_graph(frame.labels, frame.depth, frame.intrinsics, config)
+    m = frame.meta
+    return g, GraphRecord(m.place, m.sequence, m.condition, m.camera, m.index, m.source)
+
+
+_WORKER: dict[str, object] = {}
+
+
+def _init_worker(dataset: Dataset, config: GraphConfig) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    _WORKER["dataset"], _WORKER["config"] = dataset, config
+
+
+def _build_chunk(indices: list[int]) -> list[tuple[int, SceneGraph, GraphRecord]]:
+    ds, cfg = _WORKER["dataset"], _WORKER["config"]
+    return [(i, *graph_of_frame(ds, i, cfg)) for i in indices]  # type: ignore[arg-type]
+
+
+def build_graph_dataset(
+    dataset: Dataset | str | Path,
+    out: str | Path,
+    config: GraphConfig,
+    workers: int | None = None,
+    progress: bool = True,
+) -> Path:
+    """Build the graph of every frame of ``dataset`` and write them to ``out`` (``.npz``); returns ``out``."""
+    ds = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)
+    if len(ds) == 0:
+        raise ValueError(f"{ds.root}: no frames to build graphs of (check the filters)")
+    out = Path(out)
+    if out.suffix != ".npz":
+        raise ValueError(f"the graph dataset file must end in .npz, got {out}")
+    chunks = [list(range(s, min(s + CHUNK, len(ds)))) for s in range(0, len(ds), CHUNK)]
+    results: list[tuple[SceneGraph, GraphRecord] | None] = [None] * len(ds)
+    workers = workers or os.cpu_count() or 1
+    bar = tqdm(total=len(ds), desc="graphs", unit="frame", disable=not progress)
+    if workers == 1:
+        _init_worker(ds, config)
+        done = map(_build_chunk, chunks)
+        pool = None
+    else:
+        pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(ds, config))
+        done = pool.imap_unordered(_build_chunk, chunks)
+    try:
+        for chunk in done:
+            for i, g, rec in chunk:
+                results[i] = (g, rec)
+            bar.update(len(chunk))
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+        bar.close()
+    graphs = [r[0] for r in results if r is not None]
+    records = [r[1] for r in results if r is not None]
+    assert len(graphs) == len(ds)
+    write_graphs(out, graphs, records, config, source=str(ds.root), source_format=type(ds).__name__)
+    return out
+
+
+def write_graphs(
+    out: Path,
+    graphs: list[SceneGraph],
+    records: list[GraphRecord],
+    config: GraphConfig,
+    source: str,
+    source_format: str,
+) -> Path:
+    node_ptr = np.concatenate(([0], np.cumsum([g.num_nodes for g in graphs]))).astype(np.int64)
+    edge_ptr = np.concatenate(([0], np.cumsum([g.num_edges for g in graphs]))).astype(np.int64)
+    f = config.num_features
+
+    def cat(name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        parts = [getattr(g, name) for g in graphs]
+        return np.concatenate(parts).astype(dtype) if parts else np.zeros((0, *shape), dtype)
+
+    arrays = {
+        "format": np.array(FORMAT_NAME),
+        "format_version": np.array(FORMAT_VERSION),
+        "config": np.array(json.dumps(config.to_json(), sort_keys=True)),
+        "feature_names": np.array(feature_names(config)),
+        "classes": np.array(json.dumps(class_table_json())),
+        "source": np.array(source),
+        "source_format": np.array(source_format),
+        "node_ptr": node_ptr,
+        "edge_ptr": edge_ptr,
+        "features": cat("features", (f,), np.float32).reshape(-1, f),
+        "node_labels": cat("labels", (), np.uint8),
+        "node_uv": cat("uv", (2,), np.float32).reshape(-1, 2),
+        "node_xyz": cat("xyz", (3,), np.float32).reshape(-1, 3),
+        "node_boxes": cat("boxes", (4,), np.int32).reshape(-1, 4),
+        "node_areas": cat("areas", (), np.int32),
+        "node_contour_areas": cat("contour_areas", (), np.float32),
+        "edges": cat("edges", (2,), np.int32).reshape(-1, 2),
+        "image_size": np.array([g.image_size for g in graphs], dtype=np.int32).reshape(-1, 2),
+        "dropped": np.array([g.dropped for g in graphs], dtype=np.int32),
+        "place": np.array([r.place for r in records], dtype=np.int64),
+        "sequence": np.array([r.sequence for r in records], dtype=str),
+        "condition": np.array([r.condition for r in records], dtype=str),
+        "camera": np.array([r.camera for r in records], dtype=str),
+        "frame_index": np.array([r.frame_index for r in records], dtype=np.int64),
+        "frame_source": np.array([r.source for r in records], dtype=str),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(out)
+    return out
+
+
+class GraphDataset:
+    """A ``graphvpr-graphs`` file, read back. ``ds[i]`` is the ``SceneGraph`` of graph ``i``."""
+
+    def __init__(self, arrays: dict[str, np.ndarray], path: Path) -> None:
+        self.path = path
+        self._a = arrays
+        self.config = GraphConfig.from_json(json.loads(str(arrays["config"])))
+        self.feature_names = [str(x) for x in arrays["feature_names"]]
+        self.place = arrays["place"]
+        self.sequence = arrays["sequence"]
+        self.condition = arrays["condition"]
+        self.camera = arrays["camera"]
+        self.frame_index = arrays["frame_index"]
+
+    @classmethod
+    def load(cls, path: str | Path) -> GraphDataset:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"graph dataset not found: {path}")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{path} is not a readable .npz graph dataset: {exc}") from None
+        fmt = str(arrays.get("format", ""))
+        if fmt != FORMAT_NAME:
+            raise ValueError(f"{path}: format is {fmt!r}, expected {FORMAT_NAME!r}")
+        version = int(arrays["format_version"])
+        if version != FORMAT_VERSION:
+            raise ValueError(f"{path}: unknown format_version {version}; this reader knows {FORMAT_VERSION}")
+        return cls(arrays, path)
+
+    def __len__(self) -> int:
+        return len(self.place)
+
+    def __getitem__(self, i: int) -> SceneGraph:
+        a = self._a
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"graph {i} out of range (0..{len(self) - 1})")
+        i %= len(self)
+        n0, n1 = a["node_ptr"][i], a["node_ptr"][i + 1]
+        e0, e1 = a["edge_ptr"][i], a["edge_ptr"][i + 1]
+        return SceneGraph(
+            labels=a["node_labels"][n0:n1],
+            uv=a["node_uv"][n0:n1],
+            xyz=a["node_xyz"][n0:n1],
+            boxes=a["node_boxes"][n0:n1],
+            areas=a["node_areas"][n0:n1],
+            contour_areas=a["node_contour_areas"][n0:n1],
+            edges=a["edges"][e0:e1],
+            features=a["features"][n0:n1],
+            image_size=tuple(int(v) for v in a["image_size"][i]),
+            config=self.config,
+            dropped=int(a["dropped"][i]),
+        )
+
+    @property
+    def num_nodes(self) -> np.ndarray:
+        return np.diff(self._a["node_ptr"])
+
+    @property
+    def num_edges(self) -> np.ndarray:
+        return np.diff(self._a["edge_ptr"])
+
+    def table1(self) -> dict[str, object]:
+        """The paper's Table 1 for these graphs."""
+        per_place = Counter(int(p) for p in self.place)
+        counts = sorted(per_place.values())
+        return {
+            "graphs": len(self),
+            "classes": len(per_place),
+            "class_imbalance": bool(counts and counts[-1] > counts[0]),
+            "graphs_per_class": (counts[0], counts[-1]) if counts else (0, 0),
+            "mean_nodes": float(self.num_nodes.mean()) if len(self) else 0.0,
+            "mean_edges": float(self.num_edges.mean()) if len(self) else 0.0,
+            "graphs_truncated_to_kmax": int((self._a["dropped"] > 0).sum()),
+        }
+
+    def summary(self) -> str:
+        t = self.table1()
+        lo, hi = t["graphs_per_class"]
+        lines = [
+            f"graph dataset   {self.path}",
+            f"number of graphs            {t['graphs']}",
+            f"number of classes (places)  {t['classes']}",
+            f"class imbalance             {'yes' if t['class_imbalance'] else 'no'} ({lo}..{hi} graphs per class)",
+            f"average nodes per graph     {t['mean_nodes']:.2f}",
+            f"average edges per graph     {t['mean_edges']:.2f}",
+            f"graphs cut to kmax          {t['graphs_truncated_to_kmax']} (kmax {self.config.kmax})",
+            f"features                    {len(self.feature_names)} ({self.config.features})",
+        ]
+        conds = Counter(zip((str(c) for c in self.condition), (str(c) for c in self.camera), strict=True))
+        lines.append(
+            "graphs per condition/camera " + ", ".join(f"{c or '-'}/{k}: {n}" for (c, k), n in sorted(conds.items()))
+        )
+        return "\n".join(lines)

@@ -1,0 +1,75 @@
+"""The paper's Algorithm 1 taken literally: the reference the fast path in ``graph`` is tested against.
+
+Blob by blob: a full-image mask per blob, its pixel count, centroid, external contour (bounding
+rectangle and area) and median depth computed from that mask alone; then, for **every pair** of blobs,
+``bitwise_or`` of the two masks, ``connectedComponents`` (8-connectivity), and ``N == 2`` (background
+counted) means they touch. O(n^2 * H * W): seconds to a minute on a 1280x760 frame. Same definitions,
+node order and output as ``graph.build_graph`` (see its module docstring); only the method differs.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from vpr.runtime.frame import Intrinsics
+from vpr.runtime.graph import Blobs, GraphConfig, SceneGraph, assemble, check_inputs
+
+
+def build_graph_literal(
+    labels: np.ndarray,
+    depth: np.ndarray,
+    intrinsics: Intrinsics | tuple[float, float, float, float],
+    config: GraphConfig | None = None,
+) -> SceneGraph:
+    config = config or GraphConfig()
+    labels, depth, K = check_inputs(labels, depth, intrinsics)
+    h, w = labels.shape
+    masks: list[np.ndarray] = []
+    rows = []
+    for c in range(int(labels.max()) + 1):
+        if c in config.ignore_labels:
+            continue
+        n, lab = cv2.connectedComponents((labels == c).astype(np.uint8), connectivity=8)
+        for k in range(1, n):
+            m = (lab == k).astype(np.uint8)
+            area = int(m.sum())
+            if area < config.min_blob_area:
+                continue
+            contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            assert len(contours) == 1, "an 8-connected blob has one external contour"
+            x, y, bw, bh = cv2.boundingRect(contours[0])
+            ys, xs = np.nonzero(m)
+            rows.append((c, area, (x, y, bw, bh), (xs.mean(), ys.mean()), cv2.contourArea(contours[0])))
+            masks.append(m)
+    n = len(masks)
+    cid = np.full((h, w), -1, dtype=np.int32)
+    z = np.full(n, np.nan)
+    first = np.zeros(n, dtype=np.int64)
+    for i, m in enumerate(masks):
+        on = m.astype(bool)
+        cid[on] = i
+        first[i] = int(np.flatnonzero(on.ravel())[0])
+        vals = depth[on]
+        vals = vals[np.isfinite(vals) & (vals > 0)]
+        if len(vals):
+            z[i] = np.median(vals)
+    blobs = Blobs(
+        label=np.array([r[0] for r in rows], dtype=np.uint8),
+        area=np.array([r[1] for r in rows], dtype=np.int64),
+        box=np.array([r[2] for r in rows], dtype=np.int32).reshape(-1, 4),
+        uv=np.array([r[3] for r in rows], dtype=np.float64).reshape(-1, 2),
+        contour_area=np.array([r[4] for r in rows], dtype=np.float64),
+    )
+
+    def pairwise(_cid: np.ndarray, _n: int) -> np.ndarray:
+        out = []
+        for i in range(n):
+            for j in range(i + 1, n):
+                bor = cv2.bitwise_or(masks[i], masks[j])
+                count, _ = cv2.connectedComponents(bor, connectivity=8)
+                if count == 2:
+                    out.append((i, j))
+        return np.array(out, dtype=np.int64).reshape(-1, 2)
+
+    return assemble(cid, blobs, z, first, (h, w), K, config, pairs=pairwise)

@@ -1,0 +1,37 @@
+"""Shared test helpers: where the shared/ folder (the real SYNTHIA frame) is."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SYNTHIA_LABELS = "SYNTHIA-SEQS-05-SPRING/GT/LABELS/Stereo_Left/Omni_F/000000.png"
+
+
+def shared_dir() -> Path:
+    """``$VPR_SHARED`` or ``<repo>/../shared`` (CI puts a copy of shared/ beside the clone)."""
+    env = os.environ.get("VPR_SHARED")
+    return Path(env) if env else REPO / ".." / "shared"
+
+
+@pytest.fixture
+def synthia_label_file() -> Path:
+    path = shared_dir() / "fixtures" / "synthia" / SYNTHIA_LABELS
+    if not path.is_file():
+        pytest.skip(f"the real SYNTHIA frame is not available at {path} (set VPR_SHARED to the shared folder)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_world(tmp_path_factory) -> Path:
+    """The `tiny` synthetic dataset (seed 1), made once per test session."""
+    pytest.importorskip("embreex")
+    from vpr.sim.config import preset
+    from vpr.sim.generate import generate_dataset
+
+    return generate_dataset(
+        preset("tiny", seed=1), tmp_path_factory.mktemp("world") / "tiny", workers=1, progress=False
+    )

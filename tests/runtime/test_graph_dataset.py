@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+
+from vpr.runtime.graph import GraphConfig, build_graph
+from vpr.runtime.graph_dataset import GraphDataset, build_graph_dataset
+from vpr.runtime.readers import open_dataset
+
+
+def test_graph_file_round_trips_every_graph(tiny_world, tmp_path):
+    cfg = GraphConfig(kmax=20)
+    out = build_graph_dataset(tiny_world, tmp_path / "g.npz", cfg, workers=2, progress=False)
+    gd = GraphDataset.load(out)
+    ds = open_dataset(tiny_world)
+    assert len(gd) == len(ds) == 32
+    assert gd.config == cfg
+    for i in (0, 7, 31):
+        f = ds[i]
+        want = build_graph(f.labels, f.depth, f.intrinsics, cfg)
+        got = gd[i]
+        for name in ("labels", "xyz", "boxes", "areas", "edges", "features"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+        assert got.dropped == want.dropped
+        assert gd.place[i] == f.meta.place and gd.camera[i] == f.meta.camera
+        assert gd.condition[i] == f.meta.condition and gd.frame_index[i] == f.meta.index
+    t = gd.table1()
+    assert t["graphs"] == 32 and t["classes"] == 4 and t["class_imbalance"] is False
+    assert 5 < t["mean_nodes"] <= 20 and t["mean_edges"] > t["mean_nodes"] / 2
+    assert "number of classes (places)  4" in gd.summary()
+
+
+def test_one_worker_writes_the_same_graphs(tiny_world, tmp_path):
+    cfg = GraphConfig()
+    a = GraphDataset.load(build_graph_dataset(tiny_world, tmp_path / "a.npz", cfg, workers=1, progress=False))
+    b = GraphDataset.load(build_graph_dataset(tiny_world, tmp_path / "b.npz", cfg, workers=2, progress=False))
+    for i in range(len(a)):
+        np.testing.assert_array_equal(a[i].features, b[i].features)
+        np.testing.assert_array_equal(a[i].edges, b[i].edges)
+
+
+def test_bad_files_are_refused(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        GraphDataset.load(tmp_path / "none.npz")
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a readable"):
+        GraphDataset.load(junk)
+    other = tmp_path / "other.npz"
+    np.savez(other, format=np.array("something"))
+    with pytest.raises(ValueError, match="expected 'graphvpr-graphs'"):
+        GraphDataset.load(other)
