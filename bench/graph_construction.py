@@ -58,9 +58,12 @@ def synthia_rows(quick: bool) -> list[tuple]:
     labels = lookup_table(SYNTHIA_TO_OURS)[raw[:, :, 2]]
     depth = np.full(labels.shape, 10.0, np.float32)
     rows = []
+    for area in (50, 1):  # warm-up: first calls pay for page faults and lazy initialisation
+        for _ in range(3):
+            build_graph(labels, depth, SYNTHIA_K, GraphConfig(min_blob_area=area, max_edge_distance=math.inf))
     for area in (50,) if quick else (50, 1):
         cfg = GraphConfig(min_blob_area=area, max_edge_distance=math.inf, kmax=None)
-        fast_ms, fast = _time(lambda c=cfg: build_graph(labels, depth, SYNTHIA_K, c), 10)
+        fast_ms, fast = _time(lambda c=cfg: build_graph(labels, depth, SYNTHIA_K, c), 20)
         lit_ms, lit = _time(lambda c=cfg: build_graph_literal(labels, depth, SYNTHIA_K, c), 1)
         rows.append(
             (f"SYNTHIA 1280x760, min area {area}", fast.num_nodes, fast.num_edges, lit_ms, fast_ms, _same(fast, lit))

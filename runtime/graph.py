@@ -284,6 +284,28 @@ def build_graph(
     return assemble(cid, blobs, z, first, labels.shape, K, config, pairs=touching_pairs)
 
 
+def class_boxes(labels: np.ndarray) -> dict[int, tuple[int, int, int, int]]:
+    """Bounding box ``(x, y, w, h)`` of each class present, from the runs of equal labels along the
+    rows (one pass over the image instead of one per class)."""
+    h, w = labels.shape
+    flat = labels.ravel()
+    brk = flat[1:] != flat[:-1]
+    brk[w - 1 :: w] = True
+    start = np.concatenate(([0], np.flatnonzero(brk) + 1))
+    end = np.append(start[1:], h * w) - 1  # last pixel of each run (runs never cross a row end)
+    cls = flat[start]
+    row, c0, c1 = start // w, start % w, end % w
+    order = np.argsort(cls, kind="stable")
+    cls, row, c0, c1 = cls[order], row[order], c0[order], c1[order]
+    first = np.flatnonzero(np.concatenate(([True], cls[1:] != cls[:-1])))
+    out = {}
+    for k, i in enumerate(first):
+        j = first[k + 1] if k + 1 < len(first) else len(cls)
+        x0, x1 = int(c0[i:j].min()), int(c1[i:j].max())
+        out[int(cls[i])] = (x0, int(row[i]), x1 - x0 + 1, int(row[j - 1]) - int(row[i]) + 1)
+    return out
+
+
 def extract_components(labels: np.ndarray, config: GraphConfig) -> tuple[np.ndarray, ...]:
     """Component-id image (int32, -1 = ignored class) and, per 8-connected component (small ones
     included: ``assemble`` filters them), its class, bounding box and external-contour area.
@@ -296,18 +318,17 @@ def extract_components(labels: np.ndarray, config: GraphConfig) -> tuple[np.ndar
     ignore = set(config.ignore_labels)
     comp_label, boxes, careas = [], [], []
     n_total = 0
-    for c in range(NUM_CLASSES):
+    for c, (x0, y0, bw, bh) in sorted(class_boxes(labels).items()):
         if c in ignore:
             continue
-        full = (labels == c).view(np.uint8)
-        x0, y0, bw, bh = cv2.boundingRect(full)
-        if bw == 0:  # no pixel of class c
-            continue
-        mask = full[y0 : y0 + bh, x0 : x0 + bw]
+        mask = (labels[y0 : y0 + bh, x0 : x0 + bw] == c).view(np.uint8)
         n, lab = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
         # Global ids n_total .. n_total + n - 2 for the components 1 .. n - 1, written where mask is set.
-        lab += n_total - 1
-        cv2.copyTo(lab, mask, cid[y0 : y0 + bh, x0 : x0 + bw])
+        roi = cid[y0 : y0 + bh, x0 : x0 + bw]
+        if lab.size > 1:
+            cv2.add(lab, n_total - 1, dst=roi, mask=mask)
+        else:  # (OpenCV reads a 1x1 array as a scalar)
+            roi[mask.view(bool)] = lab[mask.view(bool)] + n_total - 1
         # External contours: with RETR_CCOMP a component inside another's hole is top level too, so
         # every top-level contour is the outer boundary of exactly one component. Its bounding
         # rectangle is the component's bounding box.
@@ -317,7 +338,7 @@ def extract_components(labels: np.ndarray, config: GraphConfig) -> tuple[np.ndar
         for k, cont in enumerate(contours):
             if hier[0, k, 3] == -1:
                 px, py = cont[0, 0]
-                i = lab[py, px] - n_total  # local component (lab now holds global ids)
+                i = lab[py, px] - 1
                 carea[i] = cv2.contourArea(cont)
                 box[i] = cv2.boundingRect(cont)
         box[:, 0] += x0
@@ -387,11 +408,9 @@ def component_stats(
         m = len(vals)
         if m:
             half = m // 2
-            if m % 2:
-                z[i] = np.partition(vals, half)[half]
-            else:
-                part = np.partition(vals, (half - 1, half))
-                z[i] = (float(part[half - 1]) + float(part[half])) / 2
+            part = np.partition(vals, half)  # (one kth: a two-kth partition is ten times slower)
+            upper = float(part[half])
+            z[i] = upper if m % 2 else (float(part[:half].max()) + upper) / 2
     return Blobs(comp_label, area, box, uv, carea), z, first
 
 
@@ -417,7 +436,13 @@ def touching_pairs(cid: np.ndarray, n: int) -> np.ndarray:
         keys.append(np.minimum(a, b) * n + np.maximum(a, b))
     if not keys or n == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    u = np.unique(np.concatenate(keys))
+    k = np.concatenate(keys)
+    if n * n <= 1 << 22:  # a dense table of all pairs is cheaper than sorting the keys
+        seen = np.zeros(n * n, dtype=bool)
+        seen[k] = True
+        u = np.flatnonzero(seen)
+    else:
+        u = np.unique(k)
     return np.stack([u // n, u % n], axis=1)
 
 
