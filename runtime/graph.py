@@ -279,34 +279,55 @@ def build_graph(
     """The scene graph of one frame (see the module docstring for every definition)."""
     config = config or GraphConfig()
     labels, depth, K = check_inputs(labels, depth, intrinsics)
-    cid, comp_label, box, carea = extract_components(labels, config)
-    blobs, z, first = component_stats(cid, depth, comp_label, box, carea, config.min_blob_area)
-    return assemble(cid, blobs, z, first, labels.shape, K, config, pairs=touching_pairs)
+    runs = Runs.of(labels)
+    cid, comp_label, box, carea = extract_components(labels, runs, config)
+    runs.comp = cid.ravel()[runs.start]
+    blobs, z, first = component_stats(runs, depth, comp_label, box, carea, config.min_blob_area)
+    return assemble(cid, blobs, z, first, labels.shape, K, config, pairs=lambda _cid, n: touching_pairs(runs, n))
 
 
-def class_boxes(labels: np.ndarray) -> dict[int, tuple[int, int, int, int]]:
-    """Bounding box ``(x, y, w, h)`` of each class present, from the runs of equal labels along the
-    rows (one pass over the image instead of one per class)."""
-    h, w = labels.shape
-    flat = labels.ravel()
-    brk = flat[1:] != flat[:-1]
-    brk[w - 1 :: w] = True
-    start = np.concatenate(([0], np.flatnonzero(brk) + 1))
-    end = np.append(start[1:], h * w) - 1  # last pixel of each run (runs never cross a row end)
-    cls = flat[start]
-    row, c0, c1 = start // w, start % w, end % w
-    order = np.argsort(cls, kind="stable")
-    cls, row, c0, c1 = cls[order], row[order], c0[order], c1[order]
-    first = np.flatnonzero(np.concatenate(([True], cls[1:] != cls[:-1])))
-    out = {}
-    for k, i in enumerate(first):
-        j = first[k + 1] if k + 1 < len(first) else len(cls)
-        x0, x1 = int(c0[i:j].min()), int(c1[i:j].max())
-        out[int(cls[i])] = (x0, int(row[i]), x1 - x0 + 1, int(row[j - 1]) - int(row[i]) + 1)
-    return out
+@dataclass
+class Runs:
+    """Maximal horizontal runs of equal labels, in raster order. A run never crosses a row end, and a
+    run of a class that makes blobs lies inside one 8-connected component (``comp``, -1 for ignored
+    classes, filled in once the components are known)."""
+
+    start: np.ndarray  # (R,) flat index of the first pixel
+    length: np.ndarray  # (R,)
+    row: np.ndarray  # (R,)
+    col0: np.ndarray  # (R,) first column
+    col1: np.ndarray  # (R,) last column
+    label: np.ndarray  # (R,) uint8
+    width: int
+    comp: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, labels: np.ndarray) -> Runs:
+        h, w = labels.shape
+        flat = labels.ravel()
+        brk = flat[1:] != flat[:-1]
+        brk[w - 1 :: w] = True
+        start = np.concatenate(([0], np.flatnonzero(brk) + 1))
+        length = np.diff(np.append(start, h * w))
+        row, col0 = np.divmod(start, w)
+        return cls(start, length, row, col0, col0 + length - 1, flat[start], w)
+
+    def class_boxes(self) -> dict[int, tuple[int, int, int, int]]:
+        """Bounding box ``(x, y, w, h)`` of every class present."""
+        order = np.argsort(self.label, kind="stable")
+        cls, row = self.label[order], self.row[order]
+        c0, c1 = self.col0[order], self.col1[order]
+        first = np.flatnonzero(np.concatenate(([True], cls[1:] != cls[:-1])))
+        x0 = np.minimum.reduceat(c0, first)
+        x1 = np.maximum.reduceat(c1, first)
+        last = np.append(first[1:], len(cls)) - 1
+        return {
+            int(cls[i]): (int(x0[k]), int(row[i]), int(x1[k] - x0[k] + 1), int(row[last[k]] - row[i] + 1))
+            for k, i in enumerate(first)
+        }
 
 
-def extract_components(labels: np.ndarray, config: GraphConfig) -> tuple[np.ndarray, ...]:
+def extract_components(labels: np.ndarray, runs: Runs, config: GraphConfig) -> tuple[np.ndarray, ...]:
     """Component-id image (int32, -1 = ignored class) and, per 8-connected component (small ones
     included: ``assemble`` filters them), its class, bounding box and external-contour area.
 
@@ -318,7 +339,7 @@ def extract_components(labels: np.ndarray, config: GraphConfig) -> tuple[np.ndar
     ignore = set(config.ignore_labels)
     comp_label, boxes, careas = [], [], []
     n_total = 0
-    for c, (x0, y0, bw, bh) in sorted(class_boxes(labels).items()):
+    for c, (x0, y0, bw, bh) in sorted(runs.class_boxes().items()):
         if c in ignore:
             continue
         mask = (labels[y0 : y0 + bh, x0 : x0 + bw] == c).view(np.uint8)
@@ -353,7 +374,7 @@ def extract_components(labels: np.ndarray, config: GraphConfig) -> tuple[np.ndar
 
 
 def component_stats(
-    cid: np.ndarray,
+    runs: Runs,
     depth: np.ndarray,
     comp_label: np.ndarray,
     box: np.ndarray,
@@ -361,40 +382,32 @@ def component_stats(
     min_area: int = 1,
 ) -> tuple[Blobs, np.ndarray, np.ndarray]:
     """Pixel count, centroid, first pixel (raster order) and median valid depth (NaN where none) of
-    every component, from the runs of equal ids along the image rows (the depth only for components
-    of at least ``min_area`` pixels; NaN for the others, which ``assemble`` drops anyway).
+    every component, from the runs (the depth only for components of at least ``min_area`` pixels;
+    NaN for the others, which ``assemble`` drops anyway).
 
-    Sorting the few runs (stably, by id) instead of the many pixels groups the pixels by component
-    and keeps raster order inside each group, so a group's first element is the component's first
-    pixel; counts and centroids are sums over runs.
+    Sorting the runs (stably, by component) instead of the pixels groups the pixels by component and
+    keeps raster order inside each group, so a group's first element is the component's first pixel;
+    counts and centroids are sums over runs.
     """
     n = len(comp_label)
-    h, w = cid.shape
-    flat = cid.ravel()
     z = np.full(n, np.nan, dtype=np.float64)
     if n == 0:
         blobs = Blobs(comp_label, np.zeros(0, np.int64), box, np.zeros((0, 2)), carea)
         return blobs, z, np.zeros(0, np.int64)
-    # Runs never cross a row end: a new run starts at every row start too.
-    brk = flat[1:] != flat[:-1]
-    brk[w - 1 :: w] = True
-    run_start = np.concatenate(([0], np.flatnonzero(brk) + 1))
-    run_len = np.diff(np.append(run_start, h * w))
-    run_id = flat[run_start]
-    ro = np.argsort(run_id, kind="stable")
-    ro = ro[run_id[ro] >= 0]
-    s, ln, ids = run_start[ro], run_len[ro], run_id[ro]
+    assert runs.comp is not None
+    ro = np.argsort(runs.comp, kind="stable")
+    ro = ro[runs.comp[ro] >= 0]
+    s, ln, ids = runs.start[ro], runs.length[ro], runs.comp[ro]
     area = np.bincount(ids, weights=ln, minlength=n).astype(np.int64)
-    row, col = s // w, s % w
-    sum_x = np.bincount(ids, weights=ln * col + ln * (ln - 1) / 2.0, minlength=n)
-    sum_y = np.bincount(ids, weights=ln * row, minlength=n)
+    sum_x = np.bincount(ids, weights=ln * runs.col0[ro] + ln * (ln - 1) / 2.0, minlength=n)
+    sum_y = np.bincount(ids, weights=ln * runs.row[ro], minlength=n)
     uv = np.stack([sum_x / area, sum_y / area], axis=1)
     group_start = np.searchsorted(ids, np.arange(n + 1))  # the runs of component i start here
     first = s[group_start[:-1]].astype(np.int64)
     # Pixels in grouped order: the concatenation of arange(s[r], s[r] + ln[r]) over the sorted runs.
     csum = np.cumsum(ln)
     total = int(csum[-1])
-    idx_t = np.int32 if h * w < 2**31 else np.int64
+    idx_t = np.int32 if depth.size < 2**31 else np.int64
     steps = np.ones(total, dtype=idx_t)  # cumsum of steps: +1 inside a run, a jump at each run start
     steps[0] = s[0]
     steps[csum[:-1]] = s[1:] - (s[:-1] + ln[:-1] - 1)
@@ -414,29 +427,34 @@ def component_stats(
     return Blobs(comp_label, area, box, uv, carea), z, first
 
 
-def touching_pairs(cid: np.ndarray, n: int) -> np.ndarray:
-    """Unique (i, j), i < j, of component ids that are 8-neighbours somewhere: one scan, O(H*W)."""
-    keys = []
-    for p, q in (
-        (cid[:, :-1], cid[:, 1:]),  # right
-        (cid[:-1, :], cid[1:, :]),  # down
-        (cid[:-1, :-1], cid[1:, 1:]),  # down-right
-        (cid[:-1, 1:], cid[1:, :-1]),  # down-left
-    ):
-        if p.size == 0:  # a one-pixel-wide or -high image has no pairs in this direction
-            continue
-        pts = cv2.findNonZero(cv2.compare(p, q, cv2.CMP_NE))  # (cv2: np.nonzero on strided views is slow)
-        if pts is None:
-            continue
-        pts = pts.reshape(-1, 2)
-        xs, ys = pts[:, 0], pts[:, 1]
-        a, b = p[ys, xs].astype(np.int64), q[ys, xs].astype(np.int64)
-        ok = (a >= 0) & (b >= 0)
-        a, b = a[ok], b[ok]
-        keys.append(np.minimum(a, b) * n + np.maximum(a, b))
-    if not keys or n == 0:
+def touching_pairs(runs: Runs, n: int) -> np.ndarray:
+    """Unique (i, j), i < j, of components that are 8-neighbours somewhere, from the runs: O(runs).
+
+    Two runs touch when they are consecutive in one row, or lie in consecutive rows with column
+    ranges that overlap once widened by one pixel (the diagonal neighbours). Each run of a row meets
+    a contiguous range of the runs of the row above, found by binary search.
+    """
+    if n == 0 or runs.comp is None:
         return np.zeros((0, 2), dtype=np.int64)
-    k = np.concatenate(keys)
+    comp, row, w = runs.comp, runs.row, runs.width
+    same_row = row[1:] == row[:-1]
+    a_parts, b_parts = [comp[:-1][same_row]], [comp[1:][same_row]]
+    below = np.flatnonzero(row > 0)
+    if len(below):
+        up = (row[below] - 1) * w
+        end_flat = runs.start + runs.length - 1  # sorted, as the runs tile the image in raster order
+        lo = np.searchsorted(end_flat, up + np.maximum(runs.col0[below] - 1, 0), side="left")
+        hi = np.searchsorted(runs.start, up + np.minimum(runs.col1[below] + 1, w - 1), side="right")
+        cnt = hi - lo
+        tot = int(cnt.sum())
+        offs = np.repeat(lo - (np.cumsum(cnt) - cnt), cnt) + np.arange(tot)
+        a_parts.append(comp[offs])
+        b_parts.append(np.repeat(comp[below], cnt))
+    a = np.concatenate(a_parts).astype(np.int64)
+    b = np.concatenate(b_parts).astype(np.int64)
+    ok = (a >= 0) & (b >= 0) & (a != b)
+    a, b = a[ok], b[ok]
+    k = np.minimum(a, b) * n + np.maximum(a, b)
     if n * n <= 1 << 22:  # a dense table of all pairs is cheaper than sorting the keys
         seen = np.zeros(n * n, dtype=bool)
         seen[k] = True
