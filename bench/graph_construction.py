@@ -5,7 +5,7 @@
 
 One core (OpenCV and BLAS on one thread), both methods in the same run, the same frames. Rows: the
 real SYNTHIA frame from ../shared (1280x760; classes void and sky ignored; it has no depth image, so a
-plane 10 m away stands in and dt is off, as in the trial) with ``min_blob_area`` 50 and with no area
+noisy plane 10 m away stands in and dt is off, as in the trial) with ``min_blob_area`` 50 and with no area
 filter; and frames of our ``tiny`` world at 320x240 with the default graph settings (median over the
 frames). Every row checks that both methods give identical nodes and edges. Results: bench/RESULTS.md.
 """
@@ -56,15 +56,17 @@ def synthia_rows(quick: bool) -> list[tuple]:
         print(f"(no SYNTHIA frame at {path}: its rows are skipped)")
         return []
     labels = lookup_table(SYNTHIA_TO_OURS)[raw[:, :, 2]]
-    depth = np.full(labels.shape, 10.0, np.float32)
+    # No depth file comes with the frame: a plane 10 m away with 5 cm of sensor noise stands in (dt is
+    # off, so the depth changes nothing but the median's work; the literal method ignores it).
+    depth = (10.0 + 0.05 * np.random.default_rng(0).standard_normal(labels.shape)).astype(np.float32)
     rows = []
     for area in (50, 1):  # warm-up: first calls pay for page faults and lazy initialisation
-        for _ in range(3):
+        for _ in range(10):
             build_graph(labels, depth, SYNTHIA_K, GraphConfig(min_blob_area=area, max_edge_distance=math.inf))
     for area in (50,) if quick else (50, 1):
         cfg = GraphConfig(min_blob_area=area, max_edge_distance=math.inf, kmax=None)
-        fast_ms, fast = _time(lambda c=cfg: build_graph(labels, depth, SYNTHIA_K, c), 20)
-        lit_ms, lit = _time(lambda c=cfg: build_graph_literal(labels, depth, SYNTHIA_K, c), 1)
+        fast_ms, fast = _time(lambda c=cfg: build_graph(labels, depth, SYNTHIA_K, c), 30)
+        lit_ms, lit = _time(lambda c=cfg: build_graph_literal(labels, depth, SYNTHIA_K, c), 3 if area > 1 else 1)
         rows.append(
             (f"SYNTHIA 1280x760, min area {area}", fast.num_nodes, fast.num_edges, lit_ms, fast_ms, _same(fast, lit))
         )

@@ -280,10 +280,9 @@ def build_graph(
     config = config or GraphConfig()
     labels, depth, K = check_inputs(labels, depth, intrinsics)
     runs = Runs.of(labels)
-    cid, comp_label, box, carea = extract_components(labels, runs, config)
-    runs.comp = cid.ravel()[runs.start]
+    comp_label, box, carea = extract_components(labels, runs, config)
     blobs, z, first = component_stats(runs, depth, comp_label, box, carea, config.min_blob_area)
-    return assemble(cid, blobs, z, first, labels.shape, K, config, pairs=lambda _cid, n: touching_pairs(runs, n))
+    return assemble(None, blobs, z, first, labels.shape, K, config, pairs=lambda _cid, n: touching_pairs(runs, n))
 
 
 @dataclass
@@ -312,56 +311,62 @@ class Runs:
         row, col0 = np.divmod(start, w)
         return cls(start, length, row, col0, col0 + length - 1, flat[start], w)
 
-    def class_boxes(self) -> dict[int, tuple[int, int, int, int]]:
-        """Bounding box ``(x, y, w, h)`` of every class present."""
+    def by_class(self) -> dict[int, tuple[tuple[int, int, int, int], np.ndarray]]:
+        """For every class present: its bounding box ``(x, y, w, h)`` and the indices of its runs."""
         order = np.argsort(self.label, kind="stable")
         cls, row = self.label[order], self.row[order]
         c0, c1 = self.col0[order], self.col1[order]
         first = np.flatnonzero(np.concatenate(([True], cls[1:] != cls[:-1])))
         x0 = np.minimum.reduceat(c0, first)
         x1 = np.maximum.reduceat(c1, first)
-        last = np.append(first[1:], len(cls)) - 1
+        last = np.append(first[1:], len(cls))
         return {
-            int(cls[i]): (int(x0[k]), int(row[i]), int(x1[k] - x0[k] + 1), int(row[last[k]] - row[i] + 1))
+            int(cls[i]): (
+                (int(x0[k]), int(row[i]), int(x1[k] - x0[k] + 1), int(row[last[k] - 1] - row[i] + 1)),
+                order[i : last[k]],
+            )
             for k, i in enumerate(first)
         }
 
 
 def extract_components(labels: np.ndarray, runs: Runs, config: GraphConfig) -> tuple[np.ndarray, ...]:
-    """Component-id image (int32, -1 = ignored class) and, per 8-connected component (small ones
-    included: ``assemble`` filters them), its class, bounding box and external-contour area.
+    """Every 8-connected component of the non-ignored classes (small ones included: ``assemble``
+    filters them): its class, bounding box and external-contour area (zeros for the components
+    smaller than ``min_blob_area``); sets ``runs.comp``.
 
     Class by class, each inside the bounding box of its pixels, so the work is about twice the image,
     not once per class.
     """
-    h, w = labels.shape
-    cid = np.full((h, w), -1, dtype=np.int32)
     ignore = set(config.ignore_labels)
+    runs.comp = np.full(len(runs.start), -1, dtype=np.int32)
     comp_label, boxes, careas = [], [], []
     n_total = 0
-    for c, (x0, y0, bw, bh) in sorted(runs.class_boxes().items()):
+    for c, ((x0, y0, bw, bh), rc) in sorted(runs.by_class().items()):
         if c in ignore:
             continue
-        mask = (labels[y0 : y0 + bh, x0 : x0 + bw] == c).view(np.uint8)
-        n, lab = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
-        # Global ids n_total .. n_total + n - 2 for the components 1 .. n - 1, written where mask is set.
-        roi = cid[y0 : y0 + bh, x0 : x0 + bw]
-        if lab.size > 1:
-            cv2.add(lab, n_total - 1, dst=roi, mask=mask)
-        else:  # (OpenCV reads a 1x1 array as a scalar)
-            roi[mask.view(bool)] = lab[mask.view(bool)] + n_total - 1
-        # External contours: with RETR_CCOMP a component inside another's hole is top level too, so
-        # every top-level contour is the outer boundary of exactly one component. Its bounding
-        # rectangle is the component's bounding box.
-        contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+        sub = labels[y0 : y0 + bh, x0 : x0 + bw]
+        mask = (sub == c).view(np.uint8)
+        # 16-bit labels are faster; a box of at most 4 * 65535 pixels holds fewer than 65536 components.
+        ltype = cv2.CV_16U if sub.size <= 4 * 65535 else cv2.CV_32S
+        n, lab = cv2.connectedComponents(mask, connectivity=8, ltype=ltype)
+        # A run lies in one component, the one of its first pixel. Global ids: n_total + local - 1.
+        local = lab[runs.row[rc] - y0, runs.col0[rc] - x0].astype(np.int32)
+        runs.comp[rc] = local + (n_total - 1)
+        big = np.bincount(local, weights=runs.length[rc], minlength=n) >= config.min_blob_area
         box = np.zeros((n - 1, 4), dtype=np.int32)
         carea = np.zeros(n - 1, dtype=np.float64)
-        for k, cont in enumerate(contours):
-            if hier[0, k, 3] == -1:
-                px, py = cont[0, 0]
-                i = lab[py, px] - 1
-                carea[i] = cv2.contourArea(cont)
-                box[i] = cv2.boundingRect(cont)
+        if big.any():  # boxes and contour areas are needed only for components that become nodes
+            # External contours: with RETR_CCOMP a component inside another's hole is top level too,
+            # so every top-level contour is the outer boundary of exactly one component. Its bounding
+            # rectangle is the component's bounding box.
+            contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+            for k, cont in enumerate(contours):
+                if hier[0, k, 3] == -1:
+                    px, py = cont[0, 0]
+                    j = lab[py, px]
+                    if big[j]:
+                        carea[j - 1] = cv2.contourArea(cont)
+                        box[j - 1] = cv2.boundingRect(cont)
         box[:, 0] += x0
         box[:, 1] += y0
         comp_label.append(np.full(n - 1, c, dtype=np.uint8))
@@ -369,8 +374,8 @@ def extract_components(labels: np.ndarray, runs: Runs, config: GraphConfig) -> t
         careas.append(carea)
         n_total += n - 1
     if not comp_label:
-        return cid, np.zeros(0, np.uint8), np.zeros((0, 4), np.int32), np.zeros(0)
-    return cid, np.concatenate(comp_label), np.concatenate(boxes), np.concatenate(careas)
+        return np.zeros(0, np.uint8), np.zeros((0, 4), np.int32), np.zeros(0)
+    return np.concatenate(comp_label), np.concatenate(boxes), np.concatenate(careas)
 
 
 def component_stats(
@@ -406,18 +411,17 @@ def component_stats(
     first = s[group_start[:-1]].astype(np.int64)
     # Pixels in grouped order: the concatenation of arange(s[r], s[r] + ln[r]) over the sorted runs.
     csum = np.cumsum(ln)
-    total = int(csum[-1])
-    idx_t = np.int32 if depth.size < 2**31 else np.int64
-    steps = np.ones(total, dtype=idx_t)  # cumsum of steps: +1 inside a run, a jump at each run start
-    steps[0] = s[0]
-    steps[csum[:-1]] = s[1:] - (s[:-1] + ln[:-1] - 1)
-    order = np.cumsum(steps, dtype=idx_t)
+    order = np.repeat(s - (csum - ln), ln)
+    order += np.arange(int(csum[-1]))
     pix_start = np.concatenate(([0], csum))[group_start]
-    d = np.take(depth.ravel(), order)  # (np.take: twice as fast as fancy indexing here)
+    # np.take with mode="clip" skips the bounds error path: the fastest gather numpy offers here
+    # (fancy indexing takes twice as long). The indices are in range by construction.
+    d = np.take(depth.ravel(), order, mode="clip")
     valid = np.isfinite(d) & (d > 0)
     for i in np.flatnonzero(area >= min_area):  # components too small to be nodes need no depth
         a, b = pix_start[i], pix_start[i + 1]
-        vals = d[a:b][valid[a:b]]
+        ok = valid[a:b]
+        vals = d[a:b] if np.count_nonzero(ok) == b - a else d[a:b][ok]  # (dense depth: no copy)
         m = len(vals)
         if m:
             half = m // 2
@@ -439,17 +443,16 @@ def touching_pairs(runs: Runs, n: int) -> np.ndarray:
     comp, row, w = runs.comp, runs.row, runs.width
     same_row = row[1:] == row[:-1]
     a_parts, b_parts = [comp[:-1][same_row]], [comp[1:][same_row]]
-    below = np.flatnonzero(row > 0)
-    if len(below):
-        up = (row[below] - 1) * w
+    below = int(np.searchsorted(row, 1))  # runs are in raster order: rows 1.. start here
+    if below < len(row):
+        up = (row[below:] - 1) * w
         end_flat = runs.start + runs.length - 1  # sorted, as the runs tile the image in raster order
-        lo = np.searchsorted(end_flat, up + np.maximum(runs.col0[below] - 1, 0), side="left")
-        hi = np.searchsorted(runs.start, up + np.minimum(runs.col1[below] + 1, w - 1), side="right")
+        lo = np.searchsorted(end_flat, up + np.maximum(runs.col0[below:] - 1, 0), side="left")
+        hi = np.searchsorted(runs.start, up + np.minimum(runs.col1[below:] + 1, w - 1), side="right")
         cnt = hi - lo
-        tot = int(cnt.sum())
-        offs = np.repeat(lo - (np.cumsum(cnt) - cnt), cnt) + np.arange(tot)
+        offs = np.repeat(lo - (np.cumsum(cnt) - cnt), cnt) + np.arange(int(cnt.sum()))
         a_parts.append(comp[offs])
-        b_parts.append(np.repeat(comp[below], cnt))
+        b_parts.append(np.repeat(comp[below:], cnt))
     a = np.concatenate(a_parts).astype(np.int64)
     b = np.concatenate(b_parts).astype(np.int64)
     ok = (a >= 0) & (b >= 0) & (a != b)
