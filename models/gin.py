@@ -1,0 +1,43 @@
+"""Dense GIN convolution over padded graphs (paper eq. 1; Xu et al., ICLR 2019).
+
+.. math::
+    \\mathbf{x}'_i = h_\\Theta\\Big((1 + \\epsilon)\\,\\mathbf{x}_i + \\sum_{j \\in \\mathcal{N}(i)} \\mathbf{x}_j\\Big)
+
+Inputs follow ``docs/graph-contract.md``: real nodes first, padding rows zero, a symmetric 0/1
+adjacency with a zero diagonal.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class DenseGINConv(nn.Module):
+    """GIN on the dense padded form; padded rows are zeroed again after the MLP (which maps 0 to a
+    non-zero vector through its biases).
+
+    Args:
+        in_channels: node feature size F.
+        out_channels: output size.
+        hidden: size of the MLP's hidden layer (default ``out_channels``).
+        eps: initial epsilon; ``train_eps`` makes it learnable.
+
+    Shapes:
+        x: [B, K, F], adj: [B, K, K], mask: [B, K] -> [B, K, out_channels]
+    """
+
+    def __init__(
+        self, in_channels: int, out_channels: int, hidden: int | None = None, eps: float = 0.0, train_eps: bool = True
+    ) -> None:
+        super().__init__()
+        hidden = hidden or out_channels
+        self.mlp = nn.Sequential(nn.Linear(in_channels, hidden), nn.ReLU(), nn.Linear(hidden, out_channels))
+        self.eps = nn.Parameter(torch.tensor([eps])) if train_eps else None
+        if not train_eps:
+            self.register_buffer("eps_fixed", torch.tensor([eps]))
+
+    def forward(self, x: torch.Tensor, adj: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        eps = self.eps if self.eps is not None else self.eps_fixed
+        h = (1.0 + eps) * x + torch.bmm(adj, x)
+        return self.mlp(h) * mask.unsqueeze(-1)

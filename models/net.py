@@ -1,0 +1,93 @@
+r"""The place-recognition network: three units of GIN -> BatchNorm -> global pooling, concatenated (eq. 10),
+then an MLP classifier (log-softmax) and a compact L2-normalised embedding head.
+
+.. math::
+    \mathbf{X}_l = \mathrm{BN}_l(\mathrm{ReLU}(\mathrm{GIN}_l(\mathbf{X}_{l-1}, A))), \quad
+    \mathbf{x}_{gd} = \big\|_{l=1}^{3} \mathrm{Pool}_l(\mathbf{X}_l)
+
+.. math::
+    \log p = \mathrm{LogSoftmax}(\mathrm{MLP}(\mathbf{x}_{gd})), \quad
+    \mathbf{e} = W \mathbf{x}_{gd} / \lVert W \mathbf{x}_{gd} \rVert
+
+Inputs are the padded dense form of ``docs/graph-contract.md``: ``features [B, kmax, F]``,
+``mask [B, kmax]``, ``adjacency [B, kmax, kmax]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from vpr.models.gin import DenseGINConv
+from vpr.models.gsap import GSAP, ORDERS, SCORES
+from vpr.models.norm import MaskedBatchNorm
+from vpr.models.pooling import POOLINGS, AddPool, MaxPool, MeanPool, Set2SetPool
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    in_channels: int
+    num_classes: int
+    kmax: int = 100
+    hidden: int = 128
+    gru_size: int = 32
+    pooling: str = "gsap"
+    gsap_order: str = "score"
+    gsap_scores: str = "bounded"
+    embedding_dim: int = 256
+    dropout: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.pooling not in POOLINGS:
+            raise ValueError(f"unknown pooling {self.pooling!r}; valid: {', '.join(POOLINGS)}")
+        if self.gsap_order not in ORDERS:
+            raise ValueError(f"unknown GSAP order {self.gsap_order!r}; valid: {', '.join(ORDERS)}")
+        if self.gsap_scores not in SCORES:
+            raise ValueError(f"unknown GSAP scores {self.gsap_scores!r}; valid: {', '.join(SCORES)}")
+        if self.in_channels < 1 or self.num_classes < 1 or self.kmax < 1:
+            raise ValueError("in_channels, num_classes and kmax must be positive")
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def make_pool(config: ModelConfig, channels: int) -> nn.Module:
+    if config.pooling == "gsap":
+        return GSAP(channels, config.gru_size, config.kmax, config.gsap_order, config.gsap_scores)
+    return {"add": AddPool, "mean": MeanPool, "max": MaxPool, "set2set": Set2SetPool}[config.pooling](channels)
+
+
+class GraphVPRNet(nn.Module):
+    """Shapes: features [B, K, F], mask [B, K], adjacency [B, K, K] ->
+    (embedding [B, embedding_dim] unit length, log_probs [B, num_classes])."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        h = config.hidden
+        self.convs = nn.ModuleList([DenseGINConv(config.in_channels if i == 0 else h, h) for i in range(3)])
+        self.norms = nn.ModuleList([MaskedBatchNorm(h) for _ in range(3)])
+        self.pools = nn.ModuleList([make_pool(config, h) for _ in range(3)])
+        gd = sum(p.out_channels for p in self.pools)
+        self.classifier = nn.Sequential(
+            nn.Linear(gd, h), nn.ReLU(), nn.Dropout(config.dropout), nn.Linear(h, config.num_classes)
+        )
+        self.embed = nn.Linear(gd, config.embedding_dim)
+
+    def descriptor(self, features: torch.Tensor, mask: torch.Tensor, adjacency: torch.Tensor) -> torch.Tensor:
+        """The paper's graph global descriptor x_gd (eq. 10): [B, sum of pooled sizes]."""
+        x, outs = features, []
+        for conv, norm, pool in zip(self.convs, self.norms, self.pools, strict=True):
+            x = norm(F.relu(conv(x, adjacency, mask)), mask)
+            outs.append(pool(x, adjacency, mask))
+        return torch.cat(outs, dim=-1)
+
+    def forward(
+        self, features: torch.Tensor, mask: torch.Tensor, adjacency: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        gd = self.descriptor(features, mask, adjacency)
+        embedding = F.normalize(self.embed(gd), dim=-1)
+        return embedding, F.log_softmax(self.classifier(gd), dim=-1)
