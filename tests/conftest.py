@@ -35,3 +35,19 @@ def tiny_world(tmp_path_factory) -> Path:
     return generate_dataset(
         preset("tiny", seed=1), tmp_path_factory.mktemp("world") / "tiny", workers=1, progress=False
     )
+
+
+@pytest.fixture(scope="session")
+def tiny_dense_graphs(tmp_path_factory) -> Path:
+    """Graphs of the `tiny` world driven with a frame every metre (160 frames): enough positions for a
+    6:2:2 split. Made once per test session."""
+    pytest.importorskip("embreex")
+    pytest.importorskip("torch")
+    from vpr.runtime.graph import GraphConfig
+    from vpr.runtime.graph_dataset import build_graph_dataset
+    from vpr.sim.config import preset
+    from vpr.sim.generate import generate_dataset
+
+    root = tmp_path_factory.mktemp("dense")
+    ds = generate_dataset(preset("tiny", seed=1, frame_step=1.0), root / "world", workers=2, progress=False)
+    return build_graph_dataset(ds, root / "graphs.npz", GraphConfig(kmax=50), workers=1, progress=False)

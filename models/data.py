@@ -1,0 +1,126 @@
+"""Graph datasets as padded tensors, feature selection, and the paper's splits (section 4.3).
+
+Splits are over **route positions** (the frame index, which every sequence and camera of our world
+shares): positions are shuffled with the seed and cut 6:2:2, and the same cut applies to every
+sequence and camera, so a test frame's exact place was never seen in training, from any view or under
+any condition (the paper's "same random seed ... no geographical overlap"). Place classes stay shared:
+each 10 m place holds several positions. Settings:
+
+- ``mixed``: every sequence and camera in all three parts (the paper's section 5, AirSim).
+- ``cross-view``: train and validate on ``train_cameras``, test on ``test_cameras``.
+- ``cross-condition``: train and validate on ``train_conditions``, test on ``test_conditions``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vpr.runtime.graph import GraphConfig, feature_names
+from vpr.runtime.graph_dataset import GraphDataset
+
+SETTINGS = ("mixed", "cross-view", "cross-condition")
+
+
+@dataclass
+class PaddedSet:
+    """Padded model inputs (``docs/graph-contract.md``) and labels of a set of graphs."""
+
+    features: np.ndarray  # [G, kmax, F] float32
+    mask: np.ndarray  # [G, kmax] float32
+    adjacency: np.ndarray  # [G, kmax, kmax] uint8 (0/1), float32 per batch
+    target: np.ndarray  # [G] int64 class index (see ``Classes``)
+    place: np.ndarray  # [G] int64 place id
+    index: np.ndarray  # [G] indices into the graph file
+
+    def __len__(self) -> int:
+        return len(self.target)
+
+
+def feature_columns(file_config: GraphConfig, features: str) -> tuple[list[int], list[str]]:
+    """Which columns of a graph file's features make the ``features`` variant (full files hold all)."""
+    have = feature_names(file_config)
+    want = feature_names(GraphConfig(features=features, no_depth=file_config.no_depth))
+    missing = [n for n in want if n not in have]
+    if missing:
+        raise ValueError(
+            f"the graph file has {file_config.features!r} features, which lack {', '.join(missing)} "
+            f"needed for {features!r}; build the graphs with --features full"
+        )
+    return [have.index(n) for n in want], want
+
+
+def pad(
+    gd: GraphDataset, indices: np.ndarray, kmax: int, columns: list[int], place_to_class: dict[int, int]
+) -> PaddedSet:
+    g = len(indices)
+    f = len(columns)
+    feats = np.zeros((g, kmax, f), np.float32)
+    mask = np.zeros((g, kmax), np.float32)
+    adj = np.zeros((g, kmax, kmax), np.uint8)
+    for row, i in enumerate(indices):
+        sg = gd[int(i)].truncate(kmax)
+        n = sg.num_nodes
+        feats[row, :n] = sg.features[:, columns]
+        mask[row, :n] = 1.0
+        e = sg.edges
+        adj[row, e[:, 0], e[:, 1]] = 1
+        adj[row, e[:, 1], e[:, 0]] = 1
+    places = gd.place[indices].astype(np.int64)
+    target = np.array([place_to_class.get(int(p), -1) for p in places], dtype=np.int64)
+    return PaddedSet(feats, mask, adj, target, places, np.asarray(indices))
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    setting: str = "mixed"
+    seed: int = 0
+    train_cameras: tuple[str, ...] = ("forward",)
+    test_cameras: tuple[str, ...] = ("left",)
+    train_conditions: tuple[str, ...] = ("dawn",)
+    test_conditions: tuple[str, ...] = ("night", "day", "fog")
+    ratios: tuple[float, float, float] = (0.6, 0.2, 0.2)
+
+    def __post_init__(self) -> None:
+        if self.setting not in SETTINGS:
+            raise ValueError(f"unknown setting {self.setting!r}; valid: {', '.join(SETTINGS)}")
+
+
+def split(gd: GraphDataset, cfg: SplitConfig) -> dict[str, np.ndarray]:
+    """Graph indices of ``train``, ``val`` and ``test`` (see the module docstring)."""
+    if (gd.place < 0).any():
+        raise ValueError(f"{gd.path}: some graphs have no place id (-1); place labels are needed to train")
+    positions = np.unique(gd.frame_index)
+    rng = np.random.default_rng(cfg.seed)
+    perm = rng.permutation(positions)
+    n_train = round(cfg.ratios[0] * len(perm))
+    n_val = round(cfg.ratios[1] * len(perm))
+    part = {p: 0 for p in perm[:n_train]} | {p: 1 for p in perm[n_train : n_train + n_val]}
+    part |= {p: 2 for p in perm[n_train + n_val :]}
+    which = np.array([part[int(p)] for p in gd.frame_index])
+    cams, conds = gd.camera.astype(str), gd.condition.astype(str)
+    if cfg.setting == "mixed":
+        fit = test = np.ones(len(gd), bool)
+    elif cfg.setting == "cross-view":
+        _check(cams, cfg.train_cameras + cfg.test_cameras, "camera")
+        fit, test = np.isin(cams, cfg.train_cameras), np.isin(cams, cfg.test_cameras)
+    else:
+        _check(conds, cfg.train_conditions + cfg.test_conditions, "condition")
+        fit, test = np.isin(conds, cfg.train_conditions), np.isin(conds, cfg.test_conditions)
+    out = {
+        "train": np.flatnonzero(fit & (which == 0)),
+        "val": np.flatnonzero(fit & (which == 1)),
+        "test": np.flatnonzero(test & (which == 2)),
+    }
+    for name, idx in out.items():
+        if len(idx) == 0:
+            raise ValueError(f"the {name} split of {gd.path} is empty for setting {cfg.setting!r}")
+    return out
+
+
+def _check(values: np.ndarray, wanted: tuple[str, ...], what: str) -> None:
+    have = sorted(set(values.tolist()))
+    bad = [w for w in wanted if w not in have]
+    if bad:
+        raise ValueError(f"no graphs with {what} {', '.join(bad)}; the file has: {', '.join(have)}")

@@ -1,0 +1,314 @@
+"""Training (``vpr-train``): place classification with NLL (the paper) plus a metric-learning term on the
+compact embedding (normalised softmax over place proxies), early stopping on validation accuracy.
+
+    vpr-train graphs.npz --pooling gsap --features full --seed 0 --out runs/gsap-s0
+    vpr-train graphs.npz --setting cross-condition --train-conditions dawn --test-conditions night,day,fog ...
+
+``train(...)`` returns the checkpoint it wrote (``OUT/checkpoint.pt``): weights, model and graph
+configs, the feature layout and normalisation (the graph config), kmax, the class table, the class ->
+place mapping and the code version. ``OUT/metrics.json`` and ``OUT/curves.png`` hold the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+from tqdm import tqdm
+
+from vpr.models.data import SETTINGS, PaddedSet, SplitConfig, feature_columns, pad, split
+from vpr.models.gsap import ORDERS, SCORES
+from vpr.models.net import GraphVPRNet, ModelConfig
+from vpr.models.pooling import POOLINGS
+from vpr.runtime.classes import class_table_json
+from vpr.runtime.graph import FEATURE_SETS
+from vpr.runtime.graph_dataset import GraphDataset
+
+#: The paper's Table 2 search ranges.
+TABLE2 = {
+    "lr": (1e-4, 5e-3, 1e-3, 1e-2),
+    "hidden": (128, 256, 512),
+    "weight_decay": (0, 1e-2, 1e-3, 1e-4),
+    "kmax": (50, 100),
+}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    pooling: str = "gsap"
+    features: str = "full"
+    gsap_order: str = "score"
+    gsap_scores: str = "bounded"
+    seed: int = 0
+    lr: float = 1e-3
+    hidden: int = 128
+    weight_decay: float = 1e-4
+    kmax: int = 100
+    gru_size: int = 32
+    embedding_dim: int = 256
+    batch_size: int = 32
+    epochs: int = 100
+    patience: int = 15
+    metric_weight: float = 1.0  # weight of the normalised-softmax term on the embedding
+    metric_scale: float = 16.0
+
+
+def _code_version() -> str:
+    try:
+        return version("graphvpr")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _batches(data: PaddedSet, size: int, rng: np.random.Generator | None):
+    order = rng.permutation(len(data)) if rng is not None else np.arange(len(data))
+    for s in range(0, len(order), size):
+        i = order[s : s + size]
+        yield (
+            torch.from_numpy(data.features[i]),
+            torch.from_numpy(data.mask[i]),
+            torch.from_numpy(data.adjacency[i].astype(np.float32)),
+            torch.from_numpy(data.target[i]),
+        )
+
+
+@torch.no_grad()
+def predict(net: GraphVPRNet, data: PaddedSet, batch_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Embeddings [G, D] and log-probabilities [G, C] of a set, in eval mode."""
+    net.eval()
+    embs, logps = [], []
+    for x, m, a, _ in _batches(data, batch_size, None):
+        e, lp = net(x, m, a)
+        embs.append(e.numpy())
+        logps.append(lp.numpy())
+    return np.concatenate(embs), np.concatenate(logps)
+
+
+def recall_at(
+    query: np.ndarray, query_place: np.ndarray, db: np.ndarray, db_place: np.ndarray, ks: tuple[int, ...] = (1, 5, 10)
+) -> dict[str, float]:
+    """Recall@K: a query counts when one of its K nearest database entries (cosine) is its place."""
+    sims = query @ db.T
+    top = np.argsort(-sims, axis=1, kind="stable")[:, : max(ks)]
+    hit = db_place[top] == query_place[:, None]
+    return {f"recall@{k}": float(hit[:, :k].any(axis=1).mean()) for k in ks}
+
+
+def train(
+    graphs: str | Path, out: str | Path, cfg: TrainConfig, split_cfg: SplitConfig | None = None, progress: bool = True
+) -> Path:
+    """Train on a graph file; returns the checkpoint written to ``out/checkpoint.pt``."""
+    out = Path(out)
+    split_cfg = split_cfg or SplitConfig(seed=cfg.seed)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    gd = GraphDataset.load(graphs)
+    parts = split(gd, split_cfg)
+    columns, names = feature_columns(gd.config, cfg.features)
+    train_places = sorted({int(p) for p in gd.place[parts["train"]]})
+    place_to_class = {p: c for c, p in enumerate(train_places)}
+    sets = {k: pad(gd, v, cfg.kmax, columns, place_to_class) for k, v in parts.items()}
+    mcfg = ModelConfig(
+        in_channels=len(columns),
+        num_classes=len(train_places),
+        kmax=cfg.kmax,
+        hidden=cfg.hidden,
+        gru_size=cfg.gru_size,
+        pooling=cfg.pooling,
+        gsap_order=cfg.gsap_order,
+        gsap_scores=cfg.gsap_scores,
+        embedding_dim=cfg.embedding_dim,
+    )
+    net = GraphVPRNet(mcfg)
+    proxies = torch.nn.Parameter(torch.randn(mcfg.num_classes, cfg.embedding_dim) * 0.1)
+    opt = torch.optim.Adam([*net.parameters(), proxies], lr=cfg.lr, weight_decay=cfg.weight_decay)
+    history: list[dict[str, float]] = []
+    best, best_state, best_epoch, stale = -1.0, None, 0, 0
+    bar = tqdm(range(cfg.epochs), desc="training", unit="epoch", disable=not progress)
+    t0 = time.perf_counter()
+    for epoch in bar:
+        net.train()
+        total, count = 0.0, 0
+        for x, m, a, y in _batches(sets["train"], cfg.batch_size, rng):
+            if len(y) < 2:  # BatchNorm needs two graphs' worth of statistics
+                continue
+            emb, logp = net(x, m, a)
+            loss = F.nll_loss(logp, y)
+            if cfg.metric_weight > 0:
+                cos = emb @ F.normalize(proxies, dim=-1).T
+                loss = loss + cfg.metric_weight * F.cross_entropy(cfg.metric_scale * cos, y)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(y)
+            count += len(y)
+        _, val_logp = predict(net, sets["val"])
+        val_acc = float((val_logp.argmax(1) == sets["val"].target).mean())
+        history.append({"epoch": epoch, "loss": total / max(count, 1), "val_accuracy": val_acc})
+        bar.set_postfix(loss=f"{total / max(count, 1):.3f}", val=f"{val_acc:.3f}")
+        if val_acc > best:
+            best, best_epoch, stale = val_acc, epoch, 0
+            best_state = {k: v.clone() for k, v in net.state_dict().items()}
+        else:
+            stale += 1
+            if stale >= cfg.patience:
+                break
+    bar.close()
+    assert best_state is not None
+    net.load_state_dict(best_state)
+    metrics = evaluate(net, sets)
+    metrics |= {
+        "best_epoch": best_epoch,
+        "epochs_run": len(history),
+        "seconds": time.perf_counter() - t0,
+        "chance": 1.0 / mcfg.num_classes,
+        "sizes": {k: len(v) for k, v in sets.items()},
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint.pt"
+    torch.save(
+        {
+            "format": "graphvpr-checkpoint",
+            "format_version": 1,
+            "code_version": _code_version(),
+            "state_dict": net.state_dict(),
+            "model_config": mcfg.to_json(),
+            "train_config": asdict(cfg),
+            "split_config": asdict(split_cfg),
+            "graph_config": gd.config.to_json(),
+            "feature_names": names,
+            "kmax": cfg.kmax,
+            "classes": class_table_json(),
+            "class_to_place": train_places,
+            "metrics": metrics,
+        },
+        ckpt,
+    )
+    (out / "metrics.json").write_text(json.dumps({"metrics": metrics, "history": history}, indent=2) + "\n")
+    _plot_curves(history, out / "curves.png")
+    return ckpt
+
+
+def evaluate(net: GraphVPRNet, sets: dict[str, PaddedSet]) -> dict[str, float]:
+    """Test accuracy on places seen in training, and Recall@K of test queries against the training set."""
+    db_emb, _ = predict(net, sets["train"])
+    test = sets["test"]
+    emb, logp = predict(net, test)
+    known = test.target >= 0
+    acc = float((logp.argmax(1)[known] == test.target[known]).mean()) if known.any() else float("nan")
+    out = {"test_accuracy": acc, "test_graphs_with_unseen_place": int((~known).sum())}
+    out |= recall_at(emb, test.place, db_emb, sets["train"].place)
+    return out
+
+
+def _plot_curves(history: list[dict[str, float]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(1, 2, figsize=(8, 3))
+    ax[0].plot(ep, [h["loss"] for h in history])
+    ax[0].set_xlabel("epoch")
+    ax[0].set_ylabel("training loss")
+    ax[1].plot(ep, [h["val_accuracy"] for h in history])
+    ax[1].set_xlabel("epoch")
+    ax[1].set_ylabel("validation accuracy")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100, metadata={"Software": None})
+    plt.close(fig)
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="vpr-train",
+        description="Train the graph place-recognition network "
+        "on a graph dataset (vpr-graphs); writes OUT/checkpoint.pt, metrics.json, curves.png.",
+    )
+    p.add_argument("graphs", type=Path, help="graph dataset (.npz) from vpr-graphs")
+    p.add_argument("--out", type=Path, required=True, help="run folder to write")
+    p.add_argument("--pooling", choices=POOLINGS, default="gsap", help="global pooling of each unit")
+    p.add_argument("--features", choices=FEATURE_SETS, default="full", help="node features (paper section 4.4)")
+    p.add_argument(
+        "--gsap-order",
+        choices=ORDERS,
+        default="score",
+        help="score: sort nodes by score (order-invariant); paper: as listed",
+    )
+    p.add_argument("--gsap-scores", choices=SCORES, default="bounded", help="bounded s/(1+s), or the paper's raw")
+    p.add_argument("--seed", type=int, default=0, help="seed of the split, the weights and the batches")
+    p.add_argument("--lr", type=float, default=1e-3, help=f"learning rate (Table 2: {TABLE2['lr']})")
+    p.add_argument("--hidden", type=int, default=128, help=f"hidden size (Table 2: {TABLE2['hidden']})")
+    p.add_argument("--weight-decay", type=float, default=1e-4, help=f"Table 2: {TABLE2['weight_decay']}")
+    p.add_argument("--kmax", type=int, default=100, help="nodes kept per graph (Table 2: 50-100)")
+    p.add_argument("--epochs", type=int, default=100, help="at most this many epochs")
+    p.add_argument("--patience", type=int, default=15, help="stop after this many epochs without a better val")
+    p.add_argument("--batch-size", type=int, default=32, help="graphs per batch")
+    p.add_argument(
+        "--metric-weight", type=float, default=1.0, help="weight of the embedding's metric loss (0: NLL only)"
+    )
+    p.add_argument("--setting", choices=SETTINGS, default="mixed", help="how train and test differ (section 4.3)")
+    p.add_argument("--train-cameras", type=_names, default=("forward",), help="cross-view: training cameras")
+    p.add_argument("--test-cameras", type=_names, default=("left",), help="cross-view: test cameras")
+    p.add_argument("--train-conditions", type=_names, default=("dawn",), help="cross-condition: training conditions")
+    p.add_argument("--test-conditions", type=_names, default=("night", "day", "fog"), help="cross-condition: test")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        cfg = replace(
+            TrainConfig(),
+            pooling=args.pooling,
+            features=args.features,
+            gsap_order=args.gsap_order,
+            gsap_scores=args.gsap_scores,
+            seed=args.seed,
+            lr=args.lr,
+            hidden=args.hidden,
+            weight_decay=args.weight_decay,
+            kmax=args.kmax,
+            epochs=args.epochs,
+            patience=args.patience,
+            batch_size=args.batch_size,
+            metric_weight=args.metric_weight,
+        )
+        split_cfg = SplitConfig(
+            setting=args.setting,
+            seed=args.seed,
+            train_cameras=args.train_cameras,
+            test_cameras=args.test_cameras,
+            train_conditions=args.train_conditions,
+            test_conditions=args.test_conditions,
+        )
+        ckpt = train(args.graphs, args.out, cfg, split_cfg, progress=not args.quiet)
+    except (ValueError, FileNotFoundError) as exc:
+        p.error(str(exc))
+    m = torch.load(ckpt, weights_only=False)["metrics"]
+    print(
+        json.dumps(
+            {
+                "checkpoint": str(ckpt),
+                **{
+                    k: m[k]
+                    for k in ("test_accuracy", "recall@1", "recall@5", "chance", "best_epoch", "epochs_run", "seconds")
+                },
+            }
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,99 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from vpr.models.data import SplitConfig, split
+from vpr.models.train import TrainConfig, main, train
+from vpr.runtime.graph_dataset import GraphDataset
+
+FAST = TrainConfig(kmax=50, hidden=64, epochs=40, patience=10)
+
+
+def test_a_tiny_run_learns_places_in_seconds(tiny_dense_graphs, tmp_path):
+    ckpt = train(tiny_dense_graphs, tmp_path / "run", FAST, progress=False)
+    c = torch.load(ckpt, weights_only=False)
+    m = c["metrics"]
+    assert m["chance"] == 0.25
+    assert m["test_accuracy"] > 2 * m["chance"]  # far above chance on positions never seen in training
+    assert m["recall@1"] > 2 * m["chance"]
+    assert m["seconds"] < 60
+    for key in (
+        "state_dict",
+        "model_config",
+        "graph_config",
+        "feature_names",
+        "kmax",
+        "classes",
+        "class_to_place",
+        "code_version",
+    ):
+        assert key in c
+    assert c["kmax"] == 50 and len(c["feature_names"]) == c["model_config"]["in_channels"] == 26
+    assert (tmp_path / "run" / "curves.png").is_file()
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["history"]
+
+
+def test_runs_are_reproducible(tiny_dense_graphs, tmp_path):
+    cfg = TrainConfig(kmax=50, hidden=32, epochs=3, patience=3, pooling="mean")
+    a = torch.load(train(tiny_dense_graphs, tmp_path / "a", cfg, progress=False), weights_only=False)
+    b = torch.load(train(tiny_dense_graphs, tmp_path / "b", cfg, progress=False), weights_only=False)
+    for k, v in a["state_dict"].items():
+        torch.testing.assert_close(v, b["state_dict"][k])
+
+
+def test_splits_have_no_geographic_overlap(tiny_dense_graphs):
+    gd = GraphDataset.load(tiny_dense_graphs)
+    for setting in ("mixed", "cross-view", "cross-condition"):
+        cfg = SplitConfig(setting=setting, train_conditions=("day",), test_conditions=("night",))
+        parts = split(gd, cfg)
+        pos = {k: set(gd.frame_index[v].tolist()) for k, v in parts.items()}
+        assert not (pos["train"] & pos["test"]) and not (pos["train"] & pos["val"]) and not (pos["val"] & pos["test"])
+        n = sum(len(v) for v in pos.values())
+        assert abs(len(pos["train"]) / n - 0.6) < 0.1
+    cv = split(gd, SplitConfig(setting="cross-view"))
+    assert set(gd.camera[cv["train"]]) == {"forward"} and set(gd.camera[cv["test"]]) == {"left"}
+    cc = split(gd, SplitConfig(setting="cross-condition", train_conditions=("day",), test_conditions=("night",)))
+    assert set(gd.condition[cc["train"]]) == {"day"} and set(gd.condition[cc["test"]]) == {"night"}
+    assert np.isin(gd.place[cc["test"]], gd.place[cc["train"]]).all()
+
+
+def test_cli_trains_and_reports_json(tiny_dense_graphs, tmp_path, capsys):
+    assert (
+        main(
+            [
+                str(tiny_dense_graphs),
+                "--out",
+                str(tmp_path / "r"),
+                "--kmax",
+                "50",
+                "--hidden",
+                "32",
+                "--epochs",
+                "2",
+                "--setting",
+                "cross-view",
+                "--features",
+                "geometric",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert 0.0 <= report["test_accuracy"] <= 1.0 and "recall@1" in report
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--setting", "cross-condition", "--train-conditions", "dawn"], "no graphs with condition dawn"),
+        (["--setting", "cross-view", "--test-cameras", "down"], "no graphs with camera down"),
+    ],
+)
+def test_cli_errors_name_the_problem(tiny_dense_graphs, tmp_path, capsys, args, message):
+    with pytest.raises(SystemExit) as exc:
+        main([str(tiny_dense_graphs), "--out", str(tmp_path / "r"), "--epochs", "1", "--quiet", *args])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
