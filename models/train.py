@@ -31,6 +31,7 @@ from vpr.models.pooling import POOLINGS
 from vpr.runtime.classes import class_table_json
 from vpr.runtime.graph import FEATURE_SETS
 from vpr.runtime.graph_dataset import GraphDataset
+from vpr.runtime.metrics import recall_at_k
 
 #: The paper's Table 2 search ranges.
 TABLE2 = {
@@ -90,16 +91,6 @@ def predict(net: GraphVPRNet, data: PaddedSet, batch_size: int = 256) -> tuple[n
         embs.append(e.numpy())
         logps.append(lp.numpy())
     return np.concatenate(embs), np.concatenate(logps)
-
-
-def recall_at(
-    query: np.ndarray, query_place: np.ndarray, db: np.ndarray, db_place: np.ndarray, ks: tuple[int, ...] = (1, 5, 10)
-) -> dict[str, float]:
-    """Recall@K: a query counts when one of its K nearest database entries (cosine) is its place."""
-    sims = query @ db.T
-    top = np.argsort(-sims, axis=1, kind="stable")[:, : max(ks)]
-    hit = db_place[top] == query_place[:, None]
-    return {f"recall@{k}": float(hit[:, :k].any(axis=1).mean()) for k in ks}
 
 
 def train(
@@ -205,7 +196,7 @@ def evaluate(net: GraphVPRNet, sets: dict[str, PaddedSet]) -> dict[str, float]:
     known = test.target >= 0
     acc = float((logp.argmax(1)[known] == test.target[known]).mean()) if known.any() else float("nan")
     out = {"test_accuracy": acc, "test_graphs_with_unseen_place": int((~known).sum())}
-    out |= recall_at(emb, test.place, db_emb, sets["train"].place)
+    out |= recall_at_k(emb, test.place, db_emb, sets["train"].place)
     return out
 
 

@@ -97,3 +97,22 @@ def test_cli_errors_name_the_problem(tiny_dense_graphs, tmp_path, capsys, args, 
         main([str(tiny_dense_graphs), "--out", str(tmp_path / "r"), "--epochs", "1", "--quiet", *args])
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_vpr_eval_reports_retrieval_and_draws_the_pr_curve(tiny_dense_graphs, tmp_path, capsys):
+    import cv2
+
+    from vpr.models.evaluate import main as eval_main
+
+    ckpt = train(tiny_dense_graphs, tmp_path / "run", FAST, progress=False)
+    assert eval_main([str(ckpt), str(tiny_dense_graphs), "--json"]) == 0
+    m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    saved = torch.load(ckpt, weights_only=False)["metrics"]
+    assert m["accuracy"] == pytest.approx(saved["test_accuracy"])
+    assert m["recall@1"] == pytest.approx(saved["recall@1"])
+    assert 0.0 < m["pr_auc"] <= 1.0 and 0.0 <= m["recall@100%precision"] <= 1.0
+    img = cv2.imread(m["pr_curve_png"])
+    assert img is not None
+    assert eval_main([str(ckpt), str(tiny_dense_graphs), "--setting", "cross-view", "--json"]) == 0
+    with pytest.raises(SystemExit):
+        eval_main([str(tmp_path / "missing.pt"), str(tiny_dense_graphs)])
