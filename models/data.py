@@ -9,6 +9,10 @@ each 10 m place holds several positions. Settings:
 - ``mixed``: every sequence and camera in all three parts (the paper's section 5, AirSim).
 - ``cross-view``: train and validate on ``train_cameras``, test on ``test_cameras``.
 - ``cross-condition``: train and validate on ``train_conditions``, test on ``test_conditions``.
+- ``open-set``: places never seen in training. Place ids are shuffled with the seed and 20% are held
+  out; training and validation use the others (split by position as above); the test part is every
+  graph of the held-out places, to be searched against the frames of the first sequence (the
+  reference drive) of those same places (``open_set_database``).
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import numpy as np
 from vpr.runtime.graph import GraphConfig, feature_names
 from vpr.runtime.graph_dataset import GraphDataset
 
-SETTINGS = ("mixed", "cross-view", "cross-condition")
+SETTINGS = ("mixed", "cross-view", "cross-condition", "open-set")
 
 
 @dataclass
@@ -52,8 +56,15 @@ def feature_columns(file_config: GraphConfig, features: str) -> tuple[list[int],
 
 
 def pad(
-    gd: GraphDataset, indices: np.ndarray, kmax: int, columns: list[int], place_to_class: dict[int, int]
+    gd: GraphDataset,
+    indices: np.ndarray,
+    kmax: int,
+    columns: list[int],
+    place_to_class: dict[int, int],
+    shuffle: np.random.Generator | None = None,
 ) -> PaddedSet:
+    """Padded inputs of the graphs ``indices``; ``shuffle`` lists each graph's real nodes in a random
+    order instead of the documented one (to measure order sensitivity)."""
     g = len(indices)
     f = len(columns)
     feats = np.zeros((g, kmax, f), np.float32)
@@ -62,9 +73,11 @@ def pad(
     for row, i in enumerate(indices):
         sg = gd[int(i)].truncate(kmax)
         n = sg.num_nodes
-        feats[row, :n] = sg.features[:, columns]
+        perm = shuffle.permutation(n) if shuffle is not None else np.arange(n)
+        inv = np.argsort(perm)  # node perm[k] goes to row k
+        feats[row, :n] = sg.features[perm][:, columns]
         mask[row, :n] = 1.0
-        e = sg.edges
+        e = inv[sg.edges] if len(sg.edges) else sg.edges
         adj[row, e[:, 0], e[:, 1]] = 1
         adj[row, e[:, 1], e[:, 0]] = 1
     places = gd.place[indices].astype(np.int64)
@@ -100,6 +113,19 @@ def split(gd: GraphDataset, cfg: SplitConfig) -> dict[str, np.ndarray]:
     part |= {p: 2 for p in perm[n_train + n_val :]}
     which = np.array([part[int(p)] for p in gd.frame_index])
     cams, conds = gd.camera.astype(str), gd.condition.astype(str)
+    if cfg.setting == "open-set":
+        places = np.unique(gd.place)
+        held = set(rng.permutation(places)[: max(1, round(0.2 * len(places)))].tolist())
+        unseen = np.isin(gd.place, list(held))
+        out = {
+            "train": np.flatnonzero(~unseen & (which == 0)),
+            "val": np.flatnonzero(~unseen & (which == 1)),
+            "test": np.flatnonzero(unseen),
+        }
+        for name, idx in out.items():
+            if len(idx) == 0:
+                raise ValueError(f"the {name} split of {gd.path} is empty for setting 'open-set'")
+        return out
     if cfg.setting == "mixed":
         fit = test = np.ones(len(gd), bool)
     elif cfg.setting == "cross-view":
@@ -124,3 +150,14 @@ def _check(values: np.ndarray, wanted: tuple[str, ...], what: str) -> None:
     bad = [w for w in wanted if w not in have]
     if bad:
         raise ValueError(f"no graphs with {what} {', '.join(bad)}; the file has: {', '.join(have)}")
+
+
+def open_set_database(gd: GraphDataset, test: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Of the open-set test graphs, the reference drive's (first sequence by name) as the database
+    and the other sequences' as queries."""
+    seqs = gd.sequence[test].astype(str)
+    ref = sorted(set(seqs.tolist()))[0]
+    db, queries = test[seqs == ref], test[seqs != ref]
+    if len(queries) == 0:
+        raise ValueError("open-set retrieval needs at least two sequences (a reference drive and another)")
+    return db, queries

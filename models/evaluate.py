@@ -16,11 +16,12 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from vpr.models.data import SETTINGS, SplitConfig, feature_columns, pad, split
 from vpr.models.net import GraphVPRNet, ModelConfig
-from vpr.models.train import predict
+from vpr.models.train import predict, retrieval_parts
 from vpr.runtime.graph_dataset import GraphDataset
 from vpr.runtime.metrics import PRCurve, evaluate_retrieval
 
@@ -38,10 +39,10 @@ def load_checkpoint(path: str | Path) -> tuple[GraphVPRNet, dict]:
 
 
 def evaluate_checkpoint(
-    checkpoint: str | Path,
-    graphs: str | Path,
-    split_cfg: SplitConfig | None = None,
+    checkpoint: str | Path, graphs: str | Path, split_cfg: SplitConfig | None = None, shuffle_nodes: int | None = None
 ) -> tuple[dict[str, float], PRCurve]:
+    """Metrics and PR curve of a checkpoint; ``shuffle_nodes`` (a seed) lists every graph's nodes in a
+    random order, to measure how much the model depends on node order."""
     net, ckpt = load_checkpoint(checkpoint)
     gd = GraphDataset.load(graphs)
     split_cfg = split_cfg or SplitConfig(
@@ -50,19 +51,41 @@ def evaluate_checkpoint(
     parts = split(gd, split_cfg)
     columns, _ = feature_columns(gd.config, ckpt["train_config"]["features"])
     place_to_class = {p: c for c, p in enumerate(ckpt["class_to_place"])}
-    db = pad(gd, parts["train"], ckpt["kmax"], columns, place_to_class)
-    q = pad(gd, parts["test"], ckpt["kmax"], columns, place_to_class)
+    shuffle = np.random.default_rng(shuffle_nodes) if shuffle_nodes is not None else None
+    db_idx, q_idx = retrieval_parts(gd, parts, split_cfg.setting)
+    db = pad(gd, db_idx, ckpt["kmax"], columns, place_to_class, shuffle)
+    q = pad(gd, q_idx, ckpt["kmax"], columns, place_to_class, shuffle)
     db_emb, _ = predict(net, db)
     q_emb, q_logp = predict(net, q)
     known = q.target >= 0
+    acc = float((q_logp.argmax(1)[known] == q.target[known]).mean()) if known.any() else float("nan")
     metrics = {
-        "accuracy": float((q_logp.argmax(1)[known] == q.target[known]).mean()) if known.any() else float("nan"),
+        "accuracy": acc,
         "queries": len(q),
         "database": len(db),
         "setting": split_cfg.setting,
+        "node_order": "shuffled" if shuffle is not None else "documented",
     }
+    if net.config.pooling == "gsap":
+        metrics |= gsap_score_stats(net, q)
     retrieval, curve = evaluate_retrieval(q_emb, q.place, db_emb, db.place)
     return metrics | retrieval, curve
+
+
+@torch.no_grad()
+def gsap_score_stats(net: GraphVPRNet, data, batch_size: int = 256) -> dict[str, float]:
+    """How large the GSAP node scores s_i get over a set's real nodes (max and 99th percentile, all
+    three units): unbounded scores blow up GRU inputs and hurt int8 quantisation."""
+    net.eval()
+    scores = []
+    for s in range(0, len(data), batch_size):
+        x = torch.from_numpy(data.features[s : s + batch_size])
+        m = torch.from_numpy(data.mask[s : s + batch_size])
+        a = torch.from_numpy(data.adjacency[s : s + batch_size].astype(np.float32))
+        for state, pool in zip(net.node_states(x, m, a), net.pools, strict=True):
+            scores.append(pool.node_scores(state, a)[m > 0].numpy())
+    v = np.concatenate(scores) if scores else np.zeros(1)
+    return {"gsap_score_max": float(v.max()), "gsap_score_p99": float(np.percentile(v, 99))}
 
 
 def plot_pr(curves: dict[str, PRCurve], path: Path, title: str = "") -> Path:
@@ -99,6 +122,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--setting", choices=SETTINGS, help="override the checkpoint's split setting")
     p.add_argument("--test-conditions", help="override: comma-separated query conditions (cross-condition)")
     p.add_argument("--test-cameras", help="override: comma-separated query cameras (cross-view)")
+    p.add_argument(
+        "--shuffle-nodes",
+        type=int,
+        metavar="SEED",
+        help="list every graph's nodes in a random order (measures order sensitivity)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON line instead of a table")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     try:
@@ -114,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.test_cameras:
                 changes["test_cameras"] = tuple(args.test_cameras.split(","))
             split_cfg = replace(base, **changes)
-        metrics, curve = evaluate_checkpoint(args.checkpoint, args.graphs, split_cfg)
+        metrics, curve = evaluate_checkpoint(args.checkpoint, args.graphs, split_cfg, args.shuffle_nodes)
     except (ValueError, FileNotFoundError) as exc:
         p.error(str(exc))
     out = args.out or args.checkpoint.parent / "eval"

@@ -77,13 +77,18 @@ class GraphVPRNet(nn.Module):
         )
         self.embed = nn.Linear(gd, config.embedding_dim)
 
+    def node_states(self, features: torch.Tensor, mask: torch.Tensor, adjacency: torch.Tensor) -> list[torch.Tensor]:
+        """Node features after each unit's GIN -> ReLU -> BatchNorm: three [B, K, hidden] tensors."""
+        x, states = features, []
+        for conv, norm in zip(self.convs, self.norms, strict=True):
+            x = norm(F.relu(conv(x, adjacency, mask)), mask)
+            states.append(x)
+        return states
+
     def descriptor(self, features: torch.Tensor, mask: torch.Tensor, adjacency: torch.Tensor) -> torch.Tensor:
         """The paper's graph global descriptor x_gd (eq. 10): [B, sum of pooled sizes]."""
-        x, outs = features, []
-        for conv, norm, pool in zip(self.convs, self.norms, self.pools, strict=True):
-            x = norm(F.relu(conv(x, adjacency, mask)), mask)
-            outs.append(pool(x, adjacency, mask))
-        return torch.cat(outs, dim=-1)
+        states = self.node_states(features, mask, adjacency)
+        return torch.cat([pool(x, adjacency, mask) for x, pool in zip(states, self.pools, strict=True)], dim=-1)
 
     def forward(
         self, features: torch.Tensor, mask: torch.Tensor, adjacency: torch.Tensor

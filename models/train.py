@@ -24,7 +24,7 @@ import torch
 from torch.nn import functional as F
 from tqdm import tqdm
 
-from vpr.models.data import SETTINGS, PaddedSet, SplitConfig, feature_columns, pad, split
+from vpr.models.data import SETTINGS, PaddedSet, SplitConfig, feature_columns, open_set_database, pad, split
 from vpr.models.gsap import ORDERS, SCORES
 from vpr.models.net import GraphVPRNet, ModelConfig
 from vpr.models.pooling import POOLINGS
@@ -155,7 +155,7 @@ def train(
     bar.close()
     assert best_state is not None
     net.load_state_dict(best_state)
-    metrics = evaluate(net, sets)
+    metrics = evaluate(net, sets, gd, split_cfg.setting, cfg.kmax, columns, place_to_class)
     metrics |= {
         "best_epoch": best_epoch,
         "epochs_run": len(history),
@@ -188,16 +188,39 @@ def train(
     return ckpt
 
 
-def evaluate(net: GraphVPRNet, sets: dict[str, PaddedSet]) -> dict[str, float]:
-    """Test accuracy on places seen in training, and Recall@K of test queries against the training set."""
-    db_emb, _ = predict(net, sets["train"])
+def retrieval_parts(gd: GraphDataset, parts: dict[str, np.ndarray], setting: str) -> tuple[np.ndarray, np.ndarray]:
+    """Database and query graphs: the training part against the test part, or, in the open-set
+    setting, the held-out places' reference drive against their other drives."""
+    if setting == "open-set":
+        return open_set_database(gd, parts["test"])
+    return parts["train"], parts["test"]
+
+
+def evaluate(
+    net: GraphVPRNet,
+    sets: dict[str, PaddedSet],
+    gd: GraphDataset,
+    setting: str,
+    kmax: int,
+    columns: list[int],
+    place_to_class: dict[int, int],
+) -> dict[str, float]:
+    """Test accuracy on places seen in training (NaN in the open-set setting), and Recall@K of the
+    queries against the database (``retrieval_parts``)."""
     test = sets["test"]
-    emb, logp = predict(net, test)
+    _, logp = predict(net, test)
     known = test.target >= 0
     acc = float((logp.argmax(1)[known] == test.target[known]).mean()) if known.any() else float("nan")
     out = {"test_accuracy": acc, "test_graphs_with_unseen_place": int((~known).sum())}
-    out |= recall_at_k(emb, test.place, db_emb, sets["train"].place)
-    return out
+    if setting == "open-set":
+        db_idx, q_idx = retrieval_parts(gd, {"test": test.index}, setting)
+        db = pad(gd, db_idx, kmax, columns, place_to_class)
+        q = pad(gd, q_idx, kmax, columns, place_to_class)
+    else:
+        db, q = sets["train"], test
+    db_emb, _ = predict(net, db)
+    q_emb, _ = predict(net, q)
+    return out | recall_at_k(q_emb, q.place, db_emb, db.place)
 
 
 def _plot_curves(history: list[dict[str, float]], path: Path) -> None:

@@ -116,3 +116,38 @@ def test_vpr_eval_reports_retrieval_and_draws_the_pr_curve(tiny_dense_graphs, tm
     assert eval_main([str(ckpt), str(tiny_dense_graphs), "--setting", "cross-view", "--json"]) == 0
     with pytest.raises(SystemExit):
         eval_main([str(tmp_path / "missing.pt"), str(tiny_dense_graphs)])
+
+
+def test_node_order_matters_only_for_the_paper_order(tiny_dense_graphs, tmp_path):
+    from vpr.models.evaluate import evaluate_checkpoint
+
+    results = {}
+    for order, scores in (("score", "bounded"), ("paper", "raw")):
+        cfg = TrainConfig(kmax=50, hidden=32, gru_size=8, epochs=6, patience=6, gsap_order=order, gsap_scores=scores)
+        ckpt = train(tiny_dense_graphs, tmp_path / order, cfg, progress=False)
+        plain, _ = evaluate_checkpoint(ckpt, tiny_dense_graphs)
+        shuffled, _ = evaluate_checkpoint(ckpt, tiny_dense_graphs, shuffle_nodes=1)
+        results[order] = (plain, shuffled)
+    plain, shuffled = results["score"]
+    assert shuffled["accuracy"] == pytest.approx(plain["accuracy"]) and shuffled["recall@1"] == pytest.approx(
+        plain["recall@1"]
+    )
+    assert plain["gsap_score_max"] < 1.0  # bounded scores
+    plain, shuffled = results["paper"]
+    assert (shuffled["accuracy"], shuffled["recall@1"]) != (plain["accuracy"], plain["recall@1"])
+
+
+def test_open_set_trains_without_the_held_out_places(tiny_dense_graphs, tmp_path):
+    gd = GraphDataset.load(tiny_dense_graphs)
+    parts = split(gd, SplitConfig(setting="open-set"))
+    assert not set(gd.place[parts["test"]].tolist()) & set(gd.place[parts["train"]].tolist())
+    ckpt = train(
+        tiny_dense_graphs,
+        tmp_path / "open",
+        TrainConfig(kmax=50, hidden=32, epochs=4, patience=4),
+        SplitConfig(setting="open-set"),
+        progress=False,
+    )
+    m = torch.load(ckpt, weights_only=False)["metrics"]
+    assert np.isnan(m["test_accuracy"]) and m["test_graphs_with_unseen_place"] == len(parts["test"])
+    assert 0.0 <= m["recall@1"] <= 1.0
