@@ -63,3 +63,19 @@ def batch() -> Batch:
 def make_batch():
     """``make_batch(seed, sizes, kmax, f, p_edge=0.3)``: a random batch in both forms."""
     return random_batch
+
+
+@pytest.fixture
+def permute_nodes():
+    """``permute_nodes(batch, seed) -> (x, adj)``: the same graphs, real nodes listed in another order."""
+
+    def permute(b: Batch, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+        g = torch.Generator().manual_seed(seed)
+        x, adj = b.x.clone(), b.adj.clone()
+        for i, n in enumerate(b.sizes):
+            p = torch.randperm(n, generator=g)
+            x[i, :n] = b.x[i, :n][p]
+            adj[i, :n, :n] = b.adj[i, :n, :n][p][:, p]
+        return x, adj
+
+    return permute

@@ -4,17 +4,6 @@ import torch
 from vpr.models.gsap import GSAP
 
 
-def _permute(b, seed):
-    """The same graphs with their real nodes listed in another order."""
-    g = torch.Generator().manual_seed(seed)
-    x, adj = b.x.clone(), b.adj.clone()
-    for i, n in enumerate(b.sizes):
-        p = torch.randperm(n, generator=g)
-        x[i, :n] = b.x[i, :n][p]
-        adj[i, :n, :n] = b.adj[i, :n, :n][p][:, p]
-    return x, adj
-
-
 def test_equations_4_to_9_on_a_literal_graph():
     torch.manual_seed(0)
     pool = GSAP(2, gru_size=3, kmax=4, order="paper", scores="raw")
@@ -34,21 +23,21 @@ def test_equations_4_to_9_on_a_literal_graph():
     torch.testing.assert_close(pool(x, adj, mask), want.reshape(1, -1))
 
 
-def test_score_order_makes_gsap_permutation_invariant(make_batch):
+def test_score_order_makes_gsap_permutation_invariant(make_batch, permute_nodes):
     b = make_batch(3, [3, 9, 16, 1], kmax=16, f=5)
     torch.manual_seed(0)
     pool = GSAP(5, gru_size=4, kmax=16, order="score")
     ref = pool(b.x, b.adj, b.mask)
     for seed in range(5):
-        x, adj = _permute(b, seed)
+        x, adj = permute_nodes(b, seed)
         torch.testing.assert_close(pool(x, adj, b.mask), ref, rtol=1e-5, atol=1e-6)
 
 
-def test_paper_order_is_order_sensitive(make_batch):
+def test_paper_order_is_order_sensitive(make_batch, permute_nodes):
     b = make_batch(4, [10, 12], kmax=12, f=5, p_edge=0.5)
     torch.manual_seed(0)
     pool = GSAP(5, gru_size=4, kmax=12, order="paper", scores="raw")
-    x, adj = _permute(b, 1)
+    x, adj = permute_nodes(b, 1)
     assert not torch.allclose(pool(x, adj, b.mask), pool(b.x, b.adj, b.mask), atol=1e-4)
 
 

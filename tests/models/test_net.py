@@ -4,18 +4,8 @@ import torch
 from vpr.models.net import GraphVPRNet, ModelConfig
 
 
-def _permute(b, seed):
-    g = torch.Generator().manual_seed(seed)
-    x, adj = b.x.clone(), b.adj.clone()
-    for i, n in enumerate(b.sizes):
-        p = torch.randperm(n, generator=g)
-        x[i, :n] = b.x[i, :n][p]
-        adj[i, :n, :n] = b.adj[i, :n, :n][p][:, p]
-    return x, adj
-
-
 @pytest.mark.parametrize("pooling", ["gsap", "add", "mean", "max", "set2set"])
-def test_shapes_unit_embeddings_and_permutation_invariance(make_batch, pooling):
+def test_shapes_unit_embeddings_and_permutation_invariance(make_batch, permute_nodes, pooling):
     b = make_batch(7, [4, 11, 16, 0, 2], kmax=16, f=9)
     torch.manual_seed(0)
     net = GraphVPRNet(ModelConfig(in_channels=9, num_classes=5, kmax=16, hidden=16, gru_size=4, pooling=pooling))
@@ -27,19 +17,19 @@ def test_shapes_unit_embeddings_and_permutation_invariance(make_batch, pooling):
     torch.testing.assert_close(emb.norm(dim=-1), torch.ones(5))
     torch.testing.assert_close(logp.exp().sum(-1), torch.ones(5))
     assert torch.isfinite(emb).all()  # the empty graph (size 0) too
-    x, adj = _permute(b, 3)
+    x, adj = permute_nodes(b, 3)
     emb2, _ = net(x, b.mask, adj)
     torch.testing.assert_close(emb2, emb, rtol=1e-4, atol=1e-5)
 
 
-def test_the_paper_order_gsap_is_not_invariant(make_batch):
+def test_the_paper_order_gsap_is_not_invariant(make_batch, permute_nodes):
     b = make_batch(8, [14, 16], kmax=16, f=9, p_edge=0.5)
     torch.manual_seed(0)
     cfg = ModelConfig(
         in_channels=9, num_classes=3, kmax=16, hidden=16, gru_size=4, gsap_order="paper", gsap_scores="raw"
     )
     net = GraphVPRNet(cfg).eval()
-    x, adj = _permute(b, 1)
+    x, adj = permute_nodes(b, 1)
     assert not torch.allclose(net(x, b.mask, adj)[0], net(b.x, b.mask, b.adj)[0], atol=1e-4)
 
 
