@@ -99,6 +99,11 @@ class SplitConfig:
         if self.setting not in SETTINGS:
             raise ValueError(f"unknown setting {self.setting!r}; valid: {', '.join(SETTINGS)}")
 
+    @classmethod
+    def from_json(cls, obj: dict) -> SplitConfig:
+        """The config as stored in a checkpoint (JSON lists back to tuples)."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in obj.items()})
+
 
 def split(gd: GraphDataset, cfg: SplitConfig) -> dict[str, np.ndarray]:
     """Graph indices of ``train``, ``val`` and ``test`` (see the module docstring)."""

@@ -45,9 +45,7 @@ def evaluate_checkpoint(
     random order, to measure how much the model depends on node order."""
     net, ckpt = load_checkpoint(checkpoint)
     gd = GraphDataset.load(graphs)
-    split_cfg = split_cfg or SplitConfig(
-        **{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["split_config"].items()}
-    )
+    split_cfg = split_cfg or SplitConfig.from_json(ckpt["split_config"])
     parts = split(gd, split_cfg)
     columns, _ = feature_columns(gd.config, ckpt["train_config"]["features"])
     place_to_class = {p: c for c, p in enumerate(ckpt["class_to_place"])}
@@ -134,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         split_cfg = None
         if args.setting or args.test_conditions or args.test_cameras:
             _, ckpt = load_checkpoint(args.checkpoint)
-            base = SplitConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["split_config"].items()})
+            base = SplitConfig.from_json(ckpt["split_config"])
             changes: dict[str, object] = {}
             if args.setting:
                 changes["setting"] = args.setting

@@ -16,7 +16,6 @@ import json
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +27,7 @@ from vpr.models.data import SETTINGS, PaddedSet, SplitConfig, feature_columns, o
 from vpr.models.gsap import ORDERS, SCORES
 from vpr.models.net import GraphVPRNet, ModelConfig
 from vpr.models.pooling import POOLINGS
+from vpr.runtime import code_version
 from vpr.runtime.classes import class_table_json
 from vpr.runtime.graph import FEATURE_SETS
 from vpr.runtime.graph_dataset import GraphDataset
@@ -60,13 +60,6 @@ class TrainConfig:
     patience: int = 15
     metric_weight: float = 1.0  # weight of the normalised-softmax term on the embedding
     metric_scale: float = 16.0
-
-
-def _code_version() -> str:
-    try:
-        return version("graphvpr")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def _batches(data: PaddedSet, size: int, rng: np.random.Generator | None):
@@ -169,7 +162,7 @@ def train(
         {
             "format": "graphvpr-checkpoint",
             "format_version": 1,
-            "code_version": _code_version(),
+            "code_version": code_version(),
             "state_dict": net.state_dict(),
             "model_config": mcfg.to_json(),
             "train_config": asdict(cfg),

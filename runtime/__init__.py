@@ -6,3 +6,13 @@ Modules:
     places   place labels from camera positions.
     readers  dataset readers: our simulator's format, SYNTHIA-SEQS, X-View AirSim.
 """
+
+from importlib.metadata import PackageNotFoundError, version
+
+
+def code_version() -> str:
+    """The installed graphvpr version (written into datasets, graph files and checkpoints)."""
+    try:
+        return version("graphvpr")
+    except PackageNotFoundError:
+        return "unknown"

@@ -42,6 +42,7 @@ The padded dense form the exported model takes is specified in ``docs/graph-cont
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -282,7 +283,7 @@ def build_graph(
     runs = Runs.of(labels)
     comp_label, box, carea = extract_components(labels, runs, config)
     blobs, z, first = component_stats(runs, depth, comp_label, box, carea, config.min_blob_area)
-    return assemble(None, blobs, z, first, labels.shape, K, config, pairs=lambda _cid, n: touching_pairs(runs, n))
+    return assemble(blobs, z, first, labels.shape, K, config, pairs=lambda n: touching_pairs(runs, n))
 
 
 @dataclass
@@ -468,16 +469,16 @@ def touching_pairs(runs: Runs, n: int) -> np.ndarray:
 
 
 def assemble(
-    cid: np.ndarray,
     blobs: Blobs,
     z: np.ndarray,
     first: np.ndarray,
     shape: tuple[int, int],
     K: Intrinsics,
     config: GraphConfig,
-    pairs,
+    pairs: Callable[[int], np.ndarray],
 ) -> SceneGraph:
-    """Order the blobs, apply the depth policy, find edges (``pairs(cid, n)``), make features."""
+    """Order the blobs, apply the depth policy, find edges (``pairs(n)``: the touching pairs of the
+    ``n`` components, by component index), make features."""
     h, w = shape
     n = len(blobs.label)
     keep = blobs.area >= config.min_blob_area
@@ -493,7 +494,7 @@ def assemble(
     fx, fy, cx, cy = K.as_tuple()
     xyz = np.stack([zz * (uv[:, 0] - cx) / fx, zz * (uv[:, 1] - cy) / fy, zz], axis=1)
 
-    raw = pairs(cid, n) if n else np.zeros((0, 2), np.int64)
+    raw = pairs(n) if n else np.zeros((0, 2), np.int64)
     e = rank[raw] if len(raw) else np.zeros((0, 2), np.int64)
     e = e[(e >= 0).all(axis=1)]
     e = np.sort(e, axis=1)

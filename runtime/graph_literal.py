@@ -43,12 +43,10 @@ def build_graph_literal(
             rows.append((c, area, (x, y, bw, bh), (xs.mean(), ys.mean()), cv2.contourArea(contours[0])))
             masks.append(m)
     n = len(masks)
-    cid = np.full((h, w), -1, dtype=np.int32)
     z = np.full(n, np.nan)
     first = np.zeros(n, dtype=np.int64)
     for i, m in enumerate(masks):
         on = m.astype(bool)
-        cid[on] = i
         first[i] = int(np.flatnonzero(on.ravel())[0])
         vals = depth[on]
         vals = vals[np.isfinite(vals) & (vals > 0)]
@@ -62,7 +60,7 @@ def build_graph_literal(
         contour_area=np.array([r[4] for r in rows], dtype=np.float64),
     )
 
-    def pairwise(_cid: np.ndarray, _n: int) -> np.ndarray:
+    def pairwise(_n: int) -> np.ndarray:
         out = []
         for i in range(n):
             for j in range(i + 1, n):
@@ -72,4 +70,4 @@ def build_graph_literal(
                     out.append((i, j))
         return np.array(out, dtype=np.int64).reshape(-1, 2)
 
-    return assemble(cid, blobs, z, first, (h, w), K, config, pairs=pairwise)
+    return assemble(blobs, z, first, (h, w), K, config, pairs=pairwise)

@@ -20,13 +20,13 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
+from vpr.runtime import code_version
 from vpr.runtime.classes import class_table_json
 from vpr.runtime.readers.sim import COLUMNS, FORMAT_NAME, KNOWN_VERSIONS
 from vpr.sim.config import CAMERAS, SimConfig, Traversal
@@ -139,7 +139,7 @@ def _dataset_json(config: SimConfig, complete: bool) -> dict:
     return {
         "format": FORMAT_NAME,
         "format_version": KNOWN_VERSIONS[-1],
-        "generator": f"graphvpr {_version()}",
+        "generator": f"graphvpr {code_version()}",
         "complete": complete,
         "preset": config.preset,
         "seed": config.seed,
@@ -152,13 +152,6 @@ def _dataset_json(config: SimConfig, complete: bool) -> dict:
         "cameras": list(config.cameras),
         "config": config.to_json(),
     }
-
-
-def _version() -> str:
-    try:
-        return version("graphvpr")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def _write_json(path: Path, obj: dict) -> None:
