@@ -12,12 +12,17 @@ decay 1e-4, kmax 100):
   all with the full features;
 - ``gsap`` with the ``geometric`` and the ``semantic`` features;
 - ``gsap-paper``: the paper's GSAP (nodes as listed, raw scores), and its accuracy when the test
-  graphs list their nodes in another order (``shuffled``).
+  graphs list their nodes in another order (``shuffled``);
+- ``gsap raw scores``: our order with the paper's unbounded scores (what bounding the scores does);
+- ``gsap nll only``: our GSAP trained on the NLL loss alone, without the normalised-softmax (proxy)
+  term on the embedding (what the metric-learning term does for places never seen in training).
 
 Columns: test accuracy mean +- std over the seeds; Recall@1 of test queries against the training set;
-open-set Recall@1 (20% of the places held out of training, their other drives searched against their
-reference drive; one run, seed 0). Two runs go at a time, one thread each. Writes ``OUT.md`` and
-``OUT.json``.
+the largest GSAP node score s_i on the test graphs (seed 0); open-set Recall@1 (20% of the places
+held out of training, their other drives searched against their reference drive; one run, seed 0)
+with the compact 256-d embedding and with the paper's full descriptor x_gd. Two runs go at a time, one
+thread each. A run already in ``OUT-runs/`` with the same configuration is read, not trained again.
+Writes ``OUT.md`` and ``OUT.json`` after every run.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ import json
 import multiprocessing as mp
 import statistics
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 ROWS = {
@@ -39,7 +44,20 @@ ROWS = {
     "gsap geometric": {"pooling": "gsap", "features": "geometric"},
     "gsap semantic": {"pooling": "gsap", "features": "semantic"},
     "gsap-paper": {"pooling": "gsap", "gsap_order": "paper", "gsap_scores": "raw"},
+    "gsap raw scores": {"pooling": "gsap", "gsap_scores": "raw"},
+    "gsap nll only": {"pooling": "gsap", "metric_weight": 0.0},
 }
+
+
+def _reusable(ckpt: Path, cfg: object, split_cfg: object) -> bool:
+    """A run already on disk with the same training and split configuration (runs are seeded and
+    reproducible, so it need not be trained again)."""
+    if not ckpt.is_file():
+        return False
+    import torch
+
+    saved = torch.load(ckpt, map_location="cpu", weights_only=False)
+    return saved.get("train_config") == asdict(cfg) and saved.get("split_config") == asdict(split_cfg)
 
 
 def _run(job: tuple[str, dict, int, str, str, int, int, str]) -> dict:
@@ -52,10 +70,15 @@ def _run(job: tuple[str, dict, int, str, str, int, int, str]) -> dict:
     from vpr.models.train import TrainConfig, train
 
     cfg = replace(TrainConfig(seed=seed, epochs=epochs, patience=patience), **overrides)
+    split_cfg = SplitConfig(setting=setting, seed=seed)
     run_dir = Path(out) / f"{name.replace(' ', '-')}-{setting}-s{seed}"
     t0 = time.perf_counter()
-    ckpt = train(graphs, run_dir, cfg, SplitConfig(setting=setting, seed=seed), progress=False)
-    m = torch.load(ckpt, weights_only=False)["metrics"]
+    ckpt = run_dir / "checkpoint.pt"
+    reused = _reusable(ckpt, cfg, split_cfg)
+    if not reused:
+        ckpt = train(graphs, run_dir, cfg, split_cfg, progress=False)
+    saved = torch.load(ckpt, weights_only=False)
+    m = saved["metrics"]
     row = {
         "name": name,
         "seed": seed,
@@ -63,11 +86,21 @@ def _run(job: tuple[str, dict, int, str, str, int, int, str]) -> dict:
         "accuracy": m["test_accuracy"],
         "recall@1": m["recall@1"],
         "epochs": m["epochs_run"],
-        "seconds": time.perf_counter() - t0,
+        "best_epoch": m["best_epoch"],
+        "seconds": m["seconds"],
+        "code_version": saved["code_version"],
+        "reused": reused,
     }
-    if name == "gsap-paper" and setting == "mixed":
+    if setting == "mixed" and cfg.gsap_order == "paper":
         shuffled, _ = evaluate_checkpoint(ckpt, graphs, shuffle_nodes=seed)
         row["shuffled_accuracy"] = shuffled["accuracy"]
+    if setting == "mixed" and cfg.pooling == "gsap" and seed == 0:
+        plain, _ = evaluate_checkpoint(ckpt, graphs)
+        row["gsap_score_max"] = plain["gsap_score_max"]
+    if setting == "open-set":
+        x_gd, _ = evaluate_checkpoint(ckpt, graphs, embedding="x_gd")
+        row["recall@1 x_gd"] = x_gd["recall@1"]
+    row["wall_seconds"] = time.perf_counter() - t0
     return row
 
 
@@ -94,37 +127,47 @@ def main() -> None:
     if bad:
         ap.error(f"unknown rows {bad}; valid: {', '.join(ROWS)}")
     runs_dir = args.out.parent / (args.out.name + "-runs")
-    jobs = [
-        (r, ROWS[r], s, str(args.graphs), str(runs_dir), args.epochs, args.patience, "mixed")
-        for s in range(args.seeds)
-        for r in rows
-    ]
-    jobs += [(r, ROWS[r], 0, str(args.graphs), str(runs_dir), args.epochs, args.patience, "open-set") for r in rows]
+
+    def job(row: str, seed: int, setting: str) -> tuple:
+        return (row, ROWS[row], seed, str(args.graphs), str(runs_dir), args.epochs, args.patience, setting)
+
+    # seed 0 and the open-set runs first, so that a table cut short still has every column
+    jobs = [job(r, 0, "mixed") for r in rows] + [job(r, 0, "open-set") for r in rows]
+    jobs += [job(r, s, "mixed") for s in range(1, args.seeds) for r in rows]
     t0 = time.perf_counter()
+    results: list[dict] = []
     with mp.get_context("spawn").Pool(args.workers) as pool:
-        results = []
         for i, res in enumerate(pool.imap_unordered(_run, jobs), 1):
             results.append(res)
             print(f"[{i}/{len(jobs)} {time.perf_counter() - t0:.0f}s] {res}", flush=True)
+            _write(results, rows, args, len(jobs))
+    print(args.out.with_suffix(".md").read_text())
+
+
+def _write(results: list[dict], rows: list[str], args: argparse.Namespace, planned: int) -> None:
+    """The table so far (rewritten after every run, so that a long run can be read while it goes)."""
+    train_hours = sum(x["seconds"] for x in results) / 3600
+    status = "complete" if len(results) == planned else f"partial: {len(results)} of {planned} runs"
     lines = [
-        f"Table 4 on our world ({args.graphs}), {args.seeds} seeds, at most {args.epochs} epochs "
-        f"(patience {args.patience}); wall time {(time.perf_counter() - t0) / 60:.0f} min.",
+        f"Table 4 on our world ({args.graphs.name}), up to {args.seeds} seeds, at most {args.epochs} epochs "
+        f"(patience {args.patience}); {status}; {train_hours:.1f} h of single-thread training.",
         "",
-        "| row | test accuracy % | Recall@1 % | accuracy, nodes shuffled % | open-set Recall@1 % (seed 0) |",
-        "|---|---|---|---|---|",
+        "| row | seeds | test accuracy % | Recall@1 % | accuracy, nodes shuffled % | max s_i (seed 0) "
+        "| open-set Recall@1 %, compact (seed 0) | open-set Recall@1 %, x_gd (seed 0) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        mixed = [x for x in results if x["name"] == r and x["setting"] == "mixed"]
-        open_set = [x["recall@1"] for x in results if x["name"] == r and x["setting"] == "open-set"]
+        mixed = sorted((x for x in results if x["name"] == r and x["setting"] == "mixed"), key=lambda x: x["seed"])
+        open_set = [x for x in results if x["name"] == r and x["setting"] == "open-set"]
         shuffled = [x["shuffled_accuracy"] for x in mixed if "shuffled_accuracy" in x]
+        smax = [x["gsap_score_max"] for x in mixed if "gsap_score_max" in x]
         lines.append(
-            f"| {r} | {_fmt([x['accuracy'] for x in mixed])} | {_fmt([x['recall@1'] for x in mixed])} | "
-            f"{_fmt(shuffled)} | {_fmt(open_set)} |"
+            f"| {r} | {len(mixed)} | {_fmt([x['accuracy'] for x in mixed])} | {_fmt([x['recall@1'] for x in mixed])} "
+            f"| {_fmt(shuffled)} | {f'{smax[0]:.3g}' if smax else '-'} "
+            f"| {_fmt([x['recall@1'] for x in open_set])} | {_fmt([x['recall@1 x_gd'] for x in open_set])} |"
         )
-    text = "\n".join(lines) + "\n"
-    print(text)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".md").write_text(text)
+    args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     args.out.with_suffix(".json").write_text(json.dumps(results, indent=2) + "\n")
 
 

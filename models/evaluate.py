@@ -21,7 +21,7 @@ import torch
 
 from vpr.models.data import SETTINGS, SplitConfig, feature_columns, pad, split
 from vpr.models.net import GraphVPRNet, ModelConfig
-from vpr.models.train import predict, retrieval_parts
+from vpr.models.train import EMBEDDINGS, predict, retrieval_parts
 from vpr.runtime.graph_dataset import GraphDataset
 from vpr.runtime.metrics import PRCurve, evaluate_retrieval
 
@@ -39,10 +39,15 @@ def load_checkpoint(path: str | Path) -> tuple[GraphVPRNet, dict]:
 
 
 def evaluate_checkpoint(
-    checkpoint: str | Path, graphs: str | Path, split_cfg: SplitConfig | None = None, shuffle_nodes: int | None = None
+    checkpoint: str | Path,
+    graphs: str | Path,
+    split_cfg: SplitConfig | None = None,
+    shuffle_nodes: int | None = None,
+    embedding: str = "compact",
 ) -> tuple[dict[str, float], PRCurve]:
     """Metrics and PR curve of a checkpoint; ``shuffle_nodes`` (a seed) lists every graph's nodes in a
-    random order, to measure how much the model depends on node order."""
+    random order, to measure how much the model depends on node order; ``embedding`` (one of
+    ``EMBEDDINGS``) picks what retrieval compares."""
     net, ckpt = load_checkpoint(checkpoint)
     gd = GraphDataset.load(graphs)
     split_cfg = split_cfg or SplitConfig.from_json(ckpt["split_config"])
@@ -53,8 +58,8 @@ def evaluate_checkpoint(
     db_idx, q_idx = retrieval_parts(gd, parts, split_cfg.setting)
     db = pad(gd, db_idx, ckpt["kmax"], columns, place_to_class, shuffle)
     q = pad(gd, q_idx, ckpt["kmax"], columns, place_to_class, shuffle)
-    db_emb, _ = predict(net, db)
-    q_emb, q_logp = predict(net, q)
+    db_emb, _ = predict(net, db, embedding=embedding)
+    q_emb, q_logp = predict(net, q, embedding=embedding)
     known = q.target >= 0
     acc = float((q_logp.argmax(1)[known] == q.target[known]).mean()) if known.any() else float("nan")
     metrics = {
@@ -63,6 +68,7 @@ def evaluate_checkpoint(
         "database": len(db),
         "setting": split_cfg.setting,
         "node_order": "shuffled" if shuffle is not None else "documented",
+        "embedding": embedding,
     }
     if net.config.pooling == "gsap":
         metrics |= gsap_score_stats(net, q)
@@ -126,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         metavar="SEED",
         help="list every graph's nodes in a random order (measures order sensitivity)",
     )
+    p.add_argument("--embedding", choices=EMBEDDINGS, default="compact", help="compact 256-d head, or the paper's x_gd")
     p.add_argument("--json", action="store_true", help="print one JSON line instead of a table")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     try:
@@ -141,7 +148,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.test_cameras:
                 changes["test_cameras"] = tuple(args.test_cameras.split(","))
             split_cfg = replace(base, **changes)
-        metrics, curve = evaluate_checkpoint(args.checkpoint, args.graphs, split_cfg, args.shuffle_nodes)
+        metrics, curve = evaluate_checkpoint(
+            args.checkpoint, args.graphs, split_cfg, args.shuffle_nodes, args.embedding
+        )
     except (ValueError, FileNotFoundError) as exc:
         p.error(str(exc))
     out = args.out or args.checkpoint.parent / "eval"

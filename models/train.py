@@ -74,13 +74,25 @@ def _batches(data: PaddedSet, size: int, rng: np.random.Generator | None):
         )
 
 
+#: What retrieval compares: the compact L2-normalised head (``embedding_dim``), or the paper's full
+#: descriptor x_gd (eq. 10), L2-normalised here so that both are compared by cosine similarity.
+EMBEDDINGS = ("compact", "x_gd")
+
+
 @torch.no_grad()
-def predict(net: GraphVPRNet, data: PaddedSet, batch_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """Embeddings [G, D] and log-probabilities [G, C] of a set, in eval mode."""
+def predict(
+    net: GraphVPRNet, data: PaddedSet, batch_size: int = 256, embedding: str = "compact"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Embeddings [G, D] (``embedding``: one of ``EMBEDDINGS``) and log-probabilities [G, C] of a set,
+    in eval mode."""
+    if embedding not in EMBEDDINGS:
+        raise ValueError(f"unknown embedding {embedding!r}; valid: {', '.join(EMBEDDINGS)}")
     net.eval()
     embs, logps = [], []
     for x, m, a, _ in _batches(data, batch_size, None):
         e, lp = net(x, m, a)
+        if embedding == "x_gd":
+            e = F.normalize(net.descriptor(x, m, a), dim=-1)
         embs.append(e.numpy())
         logps.append(lp.numpy())
     return np.concatenate(embs), np.concatenate(logps)

@@ -113,6 +113,10 @@ def test_vpr_eval_reports_retrieval_and_draws_the_pr_curve(tiny_dense_graphs, tm
     assert 0.0 < m["pr_auc"] <= 1.0 and 0.0 <= m["recall@100%precision"] <= 1.0
     img = cv2.imread(m["pr_curve_png"])
     assert img is not None
+    assert eval_main([str(ckpt), str(tiny_dense_graphs), "--embedding", "x_gd", "--json"]) == 0
+    x_gd = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert x_gd["embedding"] == "x_gd" and x_gd["accuracy"] == pytest.approx(m["accuracy"])
+    assert x_gd["recall@1"] != pytest.approx(m["recall@1"], abs=1e-9) or x_gd["pr_auc"] != pytest.approx(m["pr_auc"])
     assert eval_main([str(ckpt), str(tiny_dense_graphs), "--setting", "cross-view", "--json"]) == 0
     with pytest.raises(SystemExit):
         eval_main([str(tmp_path / "missing.pt"), str(tiny_dense_graphs)])
