@@ -82,3 +82,34 @@ def evaluate_retrieval(
     curve = pr_curve(sims[:, 0], hit[:, 0], np.isin(query_place, db_place))
     out |= {"pr_auc": curve.auc, "recall@100%precision": curve.recall_at_100_precision}
     return out, curve
+
+
+def fit_match_calibration(similarity: np.ndarray, correct: np.ndarray, iterations: int = 50) -> tuple[float, float]:
+    """Platt scaling of top-1 match scores: ``a, b`` such that ``match_probability(s, a, b) =
+    1 / (1 + exp(-(a s + b)))`` estimates P(the top-1 match is the right place | similarity s).
+
+    Fitted by Newton's method on the log-likelihood, with Platt's smoothed targets so that a set where
+    every match is right (or wrong) still gives finite parameters."""
+    s = np.asarray(similarity, np.float64).ravel()
+    y = np.asarray(correct, bool).ravel()
+    if s.shape != y.shape or len(s) < 2 or not np.all(np.isfinite(s)):
+        raise ValueError(f"calibration needs >= 2 finite similarities with one label each, got {s.shape}, {y.shape}")
+    pos, neg = int(y.sum()), int((~y).sum())
+    t = np.where(y, (pos + 1.0) / (pos + 2.0), 1.0 / (neg + 2.0))
+    x = np.stack([s, np.ones_like(s)], axis=1)
+    w = np.zeros(2)
+    for _ in range(iterations):
+        p = 1.0 / (1.0 + np.exp(-(x @ w)))
+        grad = x.T @ (p - t)
+        hess = x.T @ (x * (p * (1.0 - p))[:, None]) + 1e-9 * np.eye(2)
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.abs(step).max() < 1e-10:
+            break
+    return float(w[0]), float(w[1])
+
+
+def match_probability(similarity: np.ndarray | float, a: float, b: float) -> np.ndarray:
+    """The calibrated match score of ``fit_match_calibration``: in (0, 1), increasing in similarity
+    when ``a > 0``."""
+    return 1.0 / (1.0 + np.exp(-(a * np.asarray(similarity, np.float64) + b)))

@@ -51,3 +51,22 @@ def tiny_dense_graphs(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("dense")
     ds = generate_dataset(preset("tiny", seed=1, frame_step=1.0), root / "world", workers=2, progress=False)
     return build_graph_dataset(ds, root / "graphs.npz", GraphConfig(kmax=50), workers=1, progress=False)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory, tiny_dense_graphs) -> Path:
+    """A small GSAP model trained briefly on the dense tiny graphs (kmax 50, hidden 32, GRU 8)."""
+    from vpr.models.train import TrainConfig, train
+
+    cfg = TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=4, patience=4)
+    return train(tiny_dense_graphs, tmp_path_factory.mktemp("ckpt") / "run", cfg, progress=False)
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory, tiny_checkpoint, tiny_dense_graphs) -> Path:
+    """``tiny_checkpoint`` exported to ONNX (with the real-graph parity check and calibration)."""
+    pytest.importorskip("onnxscript")
+    from vpr.export.exporter import export_model
+
+    out = tmp_path_factory.mktemp("onnx") / "model.onnx"
+    return export_model(tiny_checkpoint, out, graphs=tiny_dense_graphs).path

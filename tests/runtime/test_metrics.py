@@ -43,3 +43,19 @@ def test_bad_shapes_are_refused():
         top_k(np.zeros((2, 3)), np.zeros((4, 2)), 1)
     with pytest.raises(ValueError, match="in the database"):
         pr_curve(np.array([0.5]), np.array([False]), np.array([False]))
+
+
+def test_match_calibration_recovers_a_known_logistic_relation():
+    from vpr.runtime.metrics import fit_match_calibration, match_probability
+
+    rng = np.random.default_rng(0)
+    s = rng.uniform(0.0, 1.0, 20000)
+    correct = rng.random(20000) < match_probability(s, 12.0, -7.0)
+    a, b = fit_match_calibration(s, correct)
+    assert a == pytest.approx(12.0, rel=0.1) and b == pytest.approx(-7.0, rel=0.1)
+    p = match_probability(np.array([0.2, 0.6, 0.9]), a, b)
+    assert (np.diff(p) > 0).all() and ((p > 0) & (p < 1)).all()
+    a, b = fit_match_calibration(np.array([0.1, 0.9]), np.array([True, True]))  # all right: still finite
+    assert np.isfinite([a, b]).all()
+    with pytest.raises(ValueError, match="calibration needs"):
+        fit_match_calibration(np.array([0.5]), np.array([True]))

@@ -1,0 +1,212 @@
+"""The ONNX embedder of the lean runtime: scene graphs in, unit-length embeddings out.
+
+The model file comes from ``vpr-export``; its inputs and outputs follow ``docs/graph-contract.md``
+(``features [B, kmax, F]`` float32, ``mask [B, kmax]`` float32, ``adjacency [B, kmax, kmax]`` float32 ->
+``embedding [B, D]``), and all the runtime needs rides in its metadata (``ModelInfo``): kmax, the feature
+columns, the graph config the graphs must be built with, the model id, the match-score calibration.
+
+    emb = Embedder("model.onnx", threads=1)
+    graph = build_graph(labels, depth, intrinsics, emb.graph_config)
+    vectors = emb.embed([graph])  # (1, D) float32, unit length
+
+Imports numpy and onnxruntime only.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from vpr.runtime.graph import GraphConfig, SceneGraph, feature_names
+
+METADATA_KEY = "graphvpr"
+MODEL_FORMAT = "graphvpr-onnx"
+MODEL_FORMAT_VERSION = 1
+KNOWN_MODEL_VERSIONS = (1,)
+#: Graph-config fields that change what a graph's features mean: a graph built with other values does
+#: not fit the model (``kmax`` and ``features`` are handled by truncation and column selection).
+_GRAPH_FIELDS = ("min_blob_area", "max_edge_distance", "ignore_labels", "no_depth", "xyz_scale")
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What ``vpr-export`` wrote into the model file."""
+
+    model_id: str
+    kmax: int
+    feature_names: tuple[str, ...]
+    graph_config: GraphConfig
+    embedding_dim: int
+    outputs: tuple[str, ...]
+    quantization: str
+    code_version: str
+    calibration: dict | None  # {"a", "b"} of ``metrics.match_probability``, or None
+    raw: dict  # the whole metadata document
+
+    @classmethod
+    def from_metadata(cls, meta: dict, where: str = "model") -> ModelInfo:
+        if meta.get("format") != MODEL_FORMAT:
+            raise ValueError(
+                f"{where} is not a graphvpr model (format {meta.get('format')!r}, expected {MODEL_FORMAT!r})"
+            )
+        if meta.get("format_version") not in KNOWN_MODEL_VERSIONS:
+            raise ValueError(
+                f"{where} has model format version {meta.get('format_version')!r}; this runtime reads "
+                f"{', '.join(map(str, KNOWN_MODEL_VERSIONS))}: upgrade graphvpr"
+            )
+        try:
+            kmax = int(meta["kmax"])
+            graph_config = GraphConfig.from_json(meta["graph_config"])
+            return cls(
+                model_id=str(meta["model_id"]),
+                kmax=kmax,
+                feature_names=tuple(meta["feature_names"]),
+                graph_config=replace(graph_config, kmax=kmax),
+                embedding_dim=int(meta["embedding_dim"]),
+                outputs=tuple(meta["outputs"]),
+                quantization=str(meta.get("quantization", "fp32")),
+                code_version=str(meta.get("code_version", "unknown")),
+                calibration=meta.get("calibration"),
+                raw=meta,
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(
+                f"{where} has incomplete graphvpr metadata ({exc!r}); export it again with vpr-export"
+            ) from exc
+
+
+def read_model_info(path: str | Path) -> ModelInfo:
+    """The metadata of a model file, without building an inference session's worth of state."""
+    return Embedder(path).info
+
+
+class Embedder:
+    """An ONNX model from ``vpr-export`` on onnxruntime's CPU provider.
+
+    Args:
+        model: the ``.onnx`` file.
+        threads: onnxruntime intra-op threads (1 suits a robot board that runs other work; the
+            benchmark in ``bench/runtime.py`` measures 1 and 2).
+    """
+
+    def __init__(self, model: str | Path, threads: int = 1) -> None:
+        import onnxruntime as ort
+
+        path = Path(model)
+        if not path.is_file():
+            raise FileNotFoundError(f"model file not found: {path}")
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types for unreadable files
+            raise ValueError(f"{path} is not a readable ONNX model: {exc}") from exc
+        custom = self.session.get_modelmeta().custom_metadata_map
+        if METADATA_KEY not in custom:
+            raise ValueError(f"{path} has no graphvpr metadata: export the model with vpr-export")
+        try:
+            meta = json.loads(custom[METADATA_KEY])
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path} has unreadable graphvpr metadata: {exc}") from exc
+        self.path = path
+        self.threads = threads
+        self.info = ModelInfo.from_metadata(meta, str(path))
+        self._check_io()
+        self._columns: dict[tuple[str, ...], list[int]] = {}
+
+    def _check_io(self) -> None:
+        inputs = {i.name: i.shape for i in self.session.get_inputs()}
+        k, f = self.info.kmax, len(self.info.feature_names)
+        want = {"features": [k, f], "mask": [k], "adjacency": [k, k]}
+        for name, tail in want.items():
+            shape = inputs.get(name)
+            if shape is None or list(shape[1:]) != tail:
+                dims = ", ".join(map(str, tail))
+                raise ValueError(f"{self.path}: input {name!r} is {shape}, but its metadata says [batch, {dims}]")
+        outputs = [o.name for o in self.session.get_outputs()]
+        if "embedding" not in outputs:
+            raise ValueError(f"{self.path} has no 'embedding' output (outputs: {outputs})")
+
+    @property
+    def model_id(self) -> str:
+        return self.info.model_id
+
+    @property
+    def kmax(self) -> int:
+        return self.info.kmax
+
+    @property
+    def dim(self) -> int:
+        return self.info.embedding_dim
+
+    @property
+    def graph_config(self) -> GraphConfig:
+        """Build graphs with this config (``build_graph(..., embedder.graph_config)``)."""
+        return self.info.graph_config
+
+    def columns_for(self, config: GraphConfig) -> list[int]:
+        """Which feature columns of graphs built with ``config`` the model reads, in its order."""
+        bad = [
+            f"{f}={getattr(config, f)!r} (model: {getattr(self.graph_config, f)!r})"
+            for f in _GRAPH_FIELDS
+            if getattr(config, f) != getattr(self.graph_config, f)
+        ]
+        if bad:
+            raise ValueError(
+                f"the graph was built with another graph config than the model's: {', '.join(bad)}; "
+                "build graphs with Embedder.graph_config"
+            )
+        have = tuple(feature_names(config))
+        if have not in self._columns:
+            missing = [n for n in self.info.feature_names if n not in have]
+            if missing:
+                raise ValueError(
+                    f"the graph's {config.features!r} features lack {', '.join(missing)}, which the model reads"
+                )
+            self._columns[have] = [have.index(n) for n in self.info.feature_names]
+        return self._columns[have]
+
+    def pad(self, graphs: Sequence[SceneGraph]) -> dict[str, np.ndarray]:
+        """The model inputs of ``graphs`` (``docs/graph-contract.md``), the largest ``kmax`` nodes of each."""
+        k, f = self.kmax, len(self.info.feature_names)
+        feats = np.zeros((len(graphs), k, f), np.float32)
+        mask = np.zeros((len(graphs), k), np.float32)
+        adj = np.zeros((len(graphs), k, k), np.float32)
+        for b, g in enumerate(graphs):
+            if not isinstance(g, SceneGraph):
+                raise ValueError(f"graph {b} is a {type(g).__name__}, not a SceneGraph")
+            cols = self.columns_for(g.config)
+            n = min(g.num_nodes, k)
+            feats[b, :n] = g.features[:n][:, cols]
+            mask[b, :n] = 1.0
+            e = g.edges
+            if len(e):
+                e = e[(e[:, 0] < k) & (e[:, 1] < k)]
+                adj[b, e[:, 0], e[:, 1]] = 1.0
+                adj[b, e[:, 1], e[:, 0]] = 1.0
+        return {"features": feats, "mask": mask, "adjacency": adj}
+
+    def embed_padded(self, features: np.ndarray, mask: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+        """Embeddings [B, D] of already padded inputs."""
+        return self.session.run(["embedding"], {"features": features, "mask": mask, "adjacency": adjacency})[0]
+
+    def embed(self, graphs: SceneGraph | Sequence[SceneGraph], batch_size: int = 64) -> np.ndarray:
+        """Unit-length embeddings [N, D] float32 of one or many graphs."""
+        if isinstance(graphs, SceneGraph):
+            graphs = [graphs]
+        graphs = list(graphs)
+        if not graphs:
+            return np.zeros((0, self.dim), np.float32)
+        out = []
+        for s in range(0, len(graphs), batch_size):
+            out.append(self.embed_padded(**self.pad(graphs[s : s + batch_size])))
+        return np.concatenate(out)

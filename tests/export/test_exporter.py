@@ -1,0 +1,97 @@
+"""vpr-export: metadata, parity torch vs onnxruntime, int8, refusals."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+onnx = pytest.importorskip("onnx")
+pytest.importorskip("onnxscript")
+
+from vpr.export.exporter import ExportConfig, export_model, main, model_id, parity_graphs  # noqa: E402
+from vpr.models.evaluate import load_checkpoint  # noqa: E402
+from vpr.runtime.embedder import Embedder  # noqa: E402
+from vpr.runtime.graph import GraphConfig  # noqa: E402
+
+
+def test_metadata_carries_what_the_runtime_needs(tiny_model, tiny_checkpoint):
+    net, ckpt = load_checkpoint(tiny_checkpoint)
+    info = Embedder(tiny_model).info
+    assert info.model_id == model_id(net.state_dict())
+    assert info.kmax == ckpt["kmax"] == 50
+    assert list(info.feature_names) == ckpt["feature_names"]
+    want = GraphConfig.from_json(ckpt["graph_config"])
+    assert info.graph_config.min_blob_area == want.min_blob_area and info.graph_config.kmax == 50
+    assert info.embedding_dim == 32 and info.outputs == ("embedding",)
+    assert info.raw["class_to_place"] == ckpt["class_to_place"] and info.raw["classes"] == ckpt["classes"]
+    # a calibration is stored only when it makes the score rise with similarity
+    assert "calibration" in info.raw and (info.calibration is None or info.calibration["a"] > 0)
+    checks = info.raw["export_checks"]
+    assert checks["parity_max_abs"] < 1e-4 and checks["parity_real_max_abs"] < 1e-4
+
+
+def test_graph_is_opset_17_plus_with_a_native_gru(tiny_model):
+    model = onnx.load(str(tiny_model))
+    onnx.checker.check_model(model)
+    assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    ops = {n.op_type for n in model.graph.node}
+    assert "GRU" in ops and not ops & {"Loop", "Scan"}
+    batch = model.graph.input[0].type.tensor_type.shape.dim[0]
+    assert batch.dim_param  # dynamic batch
+
+
+def test_onnx_matches_torch_on_graphs_of_every_size(tiny_model, tiny_checkpoint):
+    net, _ = load_checkpoint(tiny_checkpoint)
+    emb = Embedder(tiny_model)
+    g = parity_graphs(50, net.config.in_channels, seed=7)
+    with torch.no_grad():
+        ref = net(*(torch.from_numpy(g[k]) for k in ("features", "mask", "adjacency")))[0].numpy()
+    got = emb.embed_padded(**g)
+    assert np.abs(got - ref).max() < 1e-4
+    one = emb.embed_padded(**{k: v[17:18] for k, v in g.items()})  # batch 1 equals its row of the batch
+    np.testing.assert_allclose(one[0], got[17], atol=1e-6)
+    # shuffling the real nodes of a graph leaves the ONNX embedding unchanged (the default sort)
+    rng = np.random.default_rng(0)
+    n = 30
+    perm = np.concatenate([rng.permutation(n), np.arange(n, 50)])
+    shuffled = {
+        "features": g["features"][n - 1 : n][:, perm],
+        "mask": g["mask"][n - 1 : n][:, perm],
+        "adjacency": g["adjacency"][n - 1 : n][:, perm][:, :, perm],
+    }
+    np.testing.assert_allclose(emb.embed_padded(**shuffled)[0], got[n - 1], atol=1e-5)
+
+
+def test_int8_is_smaller_and_close_or_refused(tiny_checkpoint, tiny_model, tmp_path):
+    report = export_model(tiny_checkpoint, tmp_path / "q.onnx", ExportConfig(int8=True))
+    assert report.int8_min_cosine >= 0.99 and report.model_id.endswith("-int8")
+    assert report.bytes < tiny_model.stat().st_size
+    q, f = Embedder(report.path), Embedder(tiny_model)
+    g = parity_graphs(50, len(f.info.feature_names), seed=3)
+    a, b = q.embed_padded(**g), f.embed_padded(**g)
+    assert (np.sum(a * b, axis=1) >= 0.99).all()
+    with pytest.raises(ValueError, match="int8 model refused"):
+        export_model(tiny_checkpoint, tmp_path / "r.onnx", ExportConfig(int8=True, min_int8_cosine=1.5))
+    assert not (tmp_path / "r.onnx").exists()
+
+
+def test_failed_parity_writes_nothing(tiny_checkpoint, tmp_path):
+    with pytest.raises(ValueError, match="parity check failed"):
+        export_model(tiny_checkpoint, tmp_path / "m.onnx", ExportConfig(parity_tolerance=-1.0))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_prints_a_json_report_and_names_errors(tiny_checkpoint, tmp_path, capsys):
+    out = tmp_path / "m.onnx"
+    assert main([str(tiny_checkpoint), "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["path"] == str(out) and report["parity_max_abs"] < 1e-4 and report["calibration"] is None
+    assert main([str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x.onnx")]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+    assert main([str(tiny_checkpoint), "--out", str(tmp_path / "x.txt")]) == 2
+    assert "must be an .onnx file" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([str(tiny_checkpoint), "--out", str(out), "--opset", "13"])
