@@ -5,9 +5,19 @@ Modules:
     frame    the ``Frame`` record every data source produces.
     places   place labels from camera positions.
     readers  dataset readers: our simulator's format, SYNTHIA-SEQS, X-View AirSim.
+    graph    scene graphs from semantic labels and depth (the paper's Algorithm 1).
+    embedder the ONNX model (from ``vpr-export``) on onnxruntime.
+    placedb  the in-memory place database (``places.npz``).
+    recognizer  frame -> graph -> embedding -> matches; ``db_cli`` is ``vpr-db``.
+
+The package ships a default model and a demo database (``default_model_path()``,
+``default_db_path()``); ``docs/default-model.md`` tells how they were made.
 """
 
 from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+_DATA = Path(__file__).resolve().parent / "data"
 
 
 def code_version() -> str:
@@ -16,3 +26,23 @@ def code_version() -> str:
         return version("graphvpr")
     except PackageNotFoundError:
         return "unknown"
+
+
+def _shipped(name: str, what: str) -> Path:
+    path = _DATA / name
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"the shipped {what} is missing ({path}); docs/default-model.md tells how to rebuild it"
+        )
+    return path
+
+
+def default_model_path() -> Path:
+    """The shipped default model (ONNX, from ``vpr-export``)."""
+    return _shipped("default.onnx", "default model")
+
+
+def default_db_path() -> Path:
+    """The shipped demo place database, built with the default model from the ``tiny`` world's
+    ``day``/``forward`` traversal (``vpr-sim --preset tiny --seed 1``)."""
+    return _shipped("places.npz", "demo place database")

@@ -38,3 +38,39 @@ def test_runtime_and_service_never_import_torch():
     assert "vpr.runtime.readers.synthia" in report["modules"]  # the walk really imported the runtime
     extra = set(report["third_party"]) - ALLOWED
     assert not extra, f"the lean runtime imports {sorted(extra)}; allowed: {sorted(ALLOWED)}"
+
+
+E2E = r"""
+import json, sys
+sys.meta_path.insert(0, type("BlockTorch", (), {"find_spec": staticmethod(
+    lambda name, path=None, target=None: (_ for _ in ()).throw(ImportError("torch is blocked"))
+    if name == "torch" or name.startswith("torch.") else None)})())
+from vpr.runtime.db_cli import build_db
+from vpr.runtime.embedder import Embedder
+from vpr.runtime.placedb import PlaceDB
+from vpr.runtime.readers import open_dataset
+from vpr.runtime.recognizer import Recognizer
+world, model, out = sys.argv[1:4]
+path = build_db(world, out, model, progress=False)
+emb = Embedder(model)
+rec = Recognizer(emb, PlaceDB.load(path, model_id=emb.model_id))
+ranks = []
+for frame in open_dataset(world):
+    r = rec.recognize(frame)
+    ranks.append([m.place for m in r.matches].index(frame.meta.place) + 1)
+print(json.dumps({"ranks": ranks, "entries": len(rec.db), "torch": "torch" in sys.modules}))
+"""
+
+
+def test_a_torch_free_runtime_builds_a_db_and_finds_every_frames_place_first(tiny_world, tiny_model, tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-c", E2E, str(tiny_world), str(tiny_model), str(tmp_path / "places.npz")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["torch"] is False and report["entries"] == 32
+    assert report["ranks"] == [1] * 32

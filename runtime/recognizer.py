@@ -1,0 +1,134 @@
+"""One RGB-D frame to place matches: scene graph -> embedding -> top-k in the place database.
+
+    rec = Recognizer(Embedder(default_model_path()), PlaceDB.load(default_db_path()))
+    result = rec.recognize(frame)          # a ``Frame`` with labels (a segmenter comes later)
+    result.matches[0].place, result.scores[0], result.timings_ms
+
+``scores`` are calibrated match scores: the estimated probability that the match is the right place,
+from a Platt fit of top-1 correctness against similarity that ``vpr-export --graphs`` stores in the
+model (``metrics.fit_match_calibration``). A model exported without it gives ``(1 + similarity) / 2``
+and ``Recognition.calibrated`` is False.
+
+Imports numpy, OpenCV and onnxruntime only (through the graph builder and the embedder).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vpr.runtime.embedder import Embedder
+from vpr.runtime.frame import Frame
+from vpr.runtime.graph import SceneGraph, build_graph
+from vpr.runtime.metrics import match_probability
+from vpr.runtime.placedb import Match, PlaceDB
+
+STAGES = ("graph", "embed", "query")
+
+
+@dataclass(frozen=True)
+class Recognition:
+    """What one frame matched, best first."""
+
+    matches: list[Match]
+    scores: list[float]  # calibrated match score of each match, in [0, 1]
+    calibrated: bool
+    timings_ms: dict[str, float]  # per stage (``STAGES``) and ``total``
+    num_nodes: int
+    dropped: int  # blobs left out to fit kmax
+    embedding: np.ndarray = field(repr=False)
+
+    def to_json(self) -> dict:
+        """A JSON-ready summary (the service sends this)."""
+        return {
+            "matches": [
+                {
+                    "entry_id": m.entry_id,
+                    "place": m.place,
+                    "similarity": m.similarity,
+                    "distance": m.distance,
+                    "score": s,
+                    "pose": None if m.pose is None else m.pose.tolist(),
+                    "metadata": m.metadata,
+                }
+                for m, s in zip(self.matches, self.scores, strict=True)
+            ],
+            "calibrated": self.calibrated,
+            "timings_ms": self.timings_ms,
+            "num_nodes": self.num_nodes,
+            "dropped": self.dropped,
+        }
+
+
+class Recognizer:
+    """Args:
+    embedder: the model.
+    db: a place database built with the same model (checked by model id).
+    k: matches per query.
+    """
+
+    def __init__(self, embedder: Embedder, db: PlaceDB, k: int = 5) -> None:
+        if db.model_id != embedder.model_id:
+            raise ValueError(
+                f"the place database was built with model {db.model_id}, but the model in use is "
+                f"{embedder.model_id}; rebuild it with vpr-db build"
+            )
+        if db.dim != embedder.dim:
+            raise ValueError(f"the place database holds {db.dim}-d embeddings, the model makes {embedder.dim}-d")
+        if k < 1:
+            raise ValueError(f"k must be >= 1, got {k}")
+        self.embedder, self.db, self.k = embedder, db, k
+        cal = embedder.info.calibration
+        self._calibration = (float(cal["a"]), float(cal["b"])) if cal else None
+
+    def graph(self, frame: Frame) -> SceneGraph:
+        """The frame's scene graph, built with the model's graph config."""
+        if not isinstance(frame, Frame):
+            raise ValueError(f"expected a Frame, got {type(frame).__name__}")
+        if frame.labels is None:
+            raise ValueError("the frame has no semantic labels; send labels with the frame")
+        return build_graph(frame.labels, frame.depth, frame.intrinsics, self.embedder.graph_config)
+
+    def scores(self, similarity: np.ndarray) -> np.ndarray:
+        """Calibrated match scores of similarities."""
+        s = np.asarray(similarity, np.float64)
+        if self._calibration is None:
+            return (1.0 + s) / 2.0
+        return match_probability(s, *self._calibration)
+
+    def embed(self, frame: Frame) -> tuple[np.ndarray, SceneGraph, dict[str, float]]:
+        """The frame's embedding [D], its graph and the stage timings (ms)."""
+        t0 = time.perf_counter()
+        g = self.graph(frame)
+        t1 = time.perf_counter()
+        e = self.embedder.embed(g)[0]
+        t2 = time.perf_counter()
+        return e, g, {"graph": 1e3 * (t1 - t0), "embed": 1e3 * (t2 - t1)}
+
+    def recognize(self, frame: Frame, k: int | None = None) -> Recognition:
+        """The frame's ``k`` best matches in the database."""
+        t0 = time.perf_counter()
+        e, g, timings = self.embed(frame)
+        t1 = time.perf_counter()
+        matches = self.db.query(e, k or self.k)
+        t2 = time.perf_counter()
+        timings = timings | {"query": 1e3 * (t2 - t1), "total": 1e3 * (t2 - t0)}
+        scores = self.scores(np.array([m.similarity for m in matches]))
+        return Recognition(
+            matches=matches,
+            scores=[float(s) for s in scores],
+            calibrated=self._calibration is not None,
+            timings_ms=timings,
+            num_nodes=min(g.num_nodes, self.embedder.kmax),
+            dropped=g.dropped + max(0, g.num_nodes - self.embedder.kmax),
+            embedding=e,
+        )
+
+    def enrol(self, frame: Frame, place: int, metadata: dict | None = None) -> int:
+        """Add the frame to the database as a view of ``place`` (its pose too, if it has one); returns
+        the new entry id. The database is changed in memory only: save it to keep it."""
+        e, _, _ = self.embed(frame)
+        poses = None if frame.pose is None else frame.pose[None]
+        return int(self.db.add(e[None], [place], poses, [metadata or {}])[0])
