@@ -23,12 +23,17 @@ falls below ``ExportConfig.min_int8_cosine`` on any parity graph.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
+import io
 import json
+import logging
 import os
 import sys
 import tempfile
 import time
+import warnings
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -284,16 +289,27 @@ def export_model(
     )
 
 
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """Silence the exporter's and the quantiser's own chatter (progress lines on stdout, "torchvision is
+    not installed" and pre-processing hints through logging, deprecation warnings): not ours to fix, and
+    vpr-export prints its own report."""
+    previous = logging.root.manager.disable
+    logging.disable(logging.WARNING)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        logging.disable(previous)
+
+
 def _torch_export(wrapped: nn.Module, path: Path, kmax: int, in_ch: int, cfg: ExportConfig) -> None:
-    import contextlib
-    import io
-    import warnings
 
     batch = torch.export.Dim("batch", min=1, max=65536)
     example = (torch.zeros(2, kmax, in_ch), torch.zeros(2, kmax), torch.zeros(2, kmax, kmax))
     outputs = ["embedding", "log_probs"] if cfg.log_probs else ["embedding"]
-    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-        warnings.simplefilter("ignore")  # the exporter's own deprecation chatter, not ours to fix
+    with _quiet():
         torch.onnx.export(
             wrapped,
             example,
@@ -311,7 +327,8 @@ def _quantize(src: Path, dst: Path) -> None:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     # per tensor: per_channel=True produced a model onnxruntime would not load (notes/trials.md)
-    quantize_dynamic(str(src), str(dst), per_channel=False, weight_type=QuantType.QInt8)
+    with _quiet():
+        quantize_dynamic(str(src), str(dst), per_channel=False, weight_type=QuantType.QInt8)
 
 
 def main(argv: list[str] | None = None) -> int:
