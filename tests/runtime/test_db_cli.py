@@ -77,3 +77,17 @@ def test_a_database_of_another_model_is_refused(tiny_model, tiny_world, tmp_path
     other.save(db)
     assert main(["eval", str(tiny_world), "--db", str(db), "--model", str(tiny_model), "--quiet"]) == 2
     assert "gvpr-0000000000000000" in capsys.readouterr().err
+
+
+def test_the_shipped_model_and_demo_database_work_together(tiny_world, capsys):
+    from vpr.runtime import default_db_path, default_model_path
+    from vpr.runtime.embedder import Embedder
+
+    emb = Embedder(default_model_path())
+    db = PlaceDB.load(default_db_path(), model_id=emb.model_id)
+    assert emb.kmax == 100 and emb.dim == 256 and emb.info.calibration is not None
+    assert len(db) == 8 and {m["condition"] for m in db.metadata} == {"day"}
+    # the README's main job: another condition and camera against the demo database, defaults only
+    assert main(["eval", str(tiny_world), "--condition", "night", "--camera", "left", "--json", "--quiet"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["queries"] == 8 and m["model_id"] == emb.model_id and 0.0 <= m["recall@1"] <= 1.0
