@@ -86,9 +86,17 @@ def test_failed_parity_writes_nothing(tiny_checkpoint, tmp_path):
 
 def test_cli_prints_a_json_report_and_names_errors(tiny_checkpoint, tmp_path, capsys):
     out = tmp_path / "m.onnx"
-    assert main([str(tiny_checkpoint), "--out", str(out), "--json"]) == 0
+    assert main([str(tiny_checkpoint), "--out", str(out), "--json", "--log-probs"]) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["path"] == str(out) and report["parity_max_abs"] < 1e-4 and report["calibration"] is None
+    emb = Embedder(out)  # the runtime reads the embedding; the class log-probabilities ride along
+    assert [o.name for o in emb.session.get_outputs()] == ["embedding", "log_probs"]
+    net, _ = load_checkpoint(tiny_checkpoint)
+    g = parity_graphs(50, net.config.in_channels, seed=2)
+    with torch.no_grad():
+        ref = net(*(torch.from_numpy(g[k]) for k in ("features", "mask", "adjacency")))[1].numpy()
+    got = emb.session.run(["log_probs"], g)[0]
+    assert np.abs(got - ref).max() < 1e-4
     assert main([str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x.onnx")]) == 2
     assert "checkpoint not found" in capsys.readouterr().err
     assert main([str(tiny_checkpoint), "--out", str(tmp_path / "x.txt")]) == 2

@@ -31,6 +31,15 @@ def test_embeds_unit_vectors_the_same_one_by_one_or_batched(tiny_model, graphs):
     assert len({tuple(np.round(r, 4)) for r in batch}) > 1  # not one constant vector
 
 
+def test_an_empty_graph_gets_a_defined_embedding(tiny_model, graphs):
+    emb = Embedder(tiny_model)
+    labels = np.full((40, 60), 1, np.uint8)  # all sky: no blob survives
+    empty = build_graph(labels, np.full((40, 60), np.nan, np.float32), (50.0, 50.0, 29.5, 19.5), emb.graph_config)
+    assert empty.num_nodes == 0
+    e = emb.embed([empty, graphs[0]])
+    assert np.isfinite(e).all() and np.linalg.norm(e[0]) == pytest.approx(1.0, abs=1e-5)
+
+
 def test_graphs_beyond_kmax_keep_their_largest_nodes(tiny_model, graphs):
     emb = Embedder(tiny_model)
     g = max(graphs, key=lambda g: g.num_nodes)
