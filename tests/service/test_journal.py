@@ -1,0 +1,491 @@
+"""The write-ahead journal and DurableDB: nothing acknowledged is lost (reopen, torn tails, kill -9), corruption
+is refused, retries are not enrolled twice, and invalid input never reaches the journal."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import textwrap
+import threading
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vpr.runtime.placedb import PlaceDB
+from vpr.service.journal import HEADER, MAGIC, DurableDB, Journal, encode_record
+
+D = 8
+MODEL = "gvpr-test"
+
+
+def unit_vectors(n: int, seed: int = 0) -> np.ndarray:
+    v = np.random.default_rng(seed).standard_normal((n, D))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def pose_of(i: int) -> np.ndarray:
+    p = np.eye(4)
+    p[:3, 3] = [i, 2.0 * i, -0.5 * i]
+    return p
+
+
+def enroll_some(ddb: DurableDB, n: int, seed: int = 0, start: int = 0) -> list[int]:
+    """Enrol ``n`` unit vectors (place ``i // 2``, a pose on every third, metadata ``{"frame": i}``)."""
+    ids = []
+    for j, v in enumerate(unit_vectors(n, seed)):
+        i = start + j
+        entry_id, dup = ddb.enroll(v, i // 2, pose=pose_of(i) if i % 3 == 0 else None, metadata={"frame": i})
+        assert not dup
+        ids.append(entry_id)
+    return ids
+
+
+def snapshot(db: PlaceDB) -> dict:
+    return {
+        "ids": db.entry_ids.copy(),
+        "places": db.places.copy(),
+        "embeddings": db.embeddings.copy(),
+        "poses": db.poses.copy(),
+        "metadata": db.metadata,
+        "next_id": db.next_id,
+    }
+
+
+def assert_same(a: dict, b: dict) -> None:
+    assert a["next_id"] == b["next_id"]
+    assert a["metadata"] == b["metadata"]
+    for key in ("ids", "places", "embeddings", "poses"):
+        np.testing.assert_array_equal(a[key], b[key])
+
+
+def record_offsets(path: Path) -> list[int]:
+    replay = Journal.replay(path)
+    offsets = []
+    for _ in replay:
+        offsets.append(replay.offset)
+    return offsets
+
+
+@pytest.fixture
+def db_path(tmp_path: Path) -> Path:
+    return tmp_path / "places.npz"
+
+
+def journal_of(db_path: Path) -> Path:
+    return db_path.with_name(db_path.name + ".journal")
+
+
+# ---------------------------------------------------------------------------------------------- Journal
+
+
+def test_record_format_is_the_documented_one(tmp_path: Path) -> None:
+    path = tmp_path / "j"
+    emb = np.arange(3, dtype=">f8")  # big-endian input is stored little-endian
+    with Journal(path) as j:
+        j.append({"op": "x", "n": 1}, {"emb": emb, "ids": np.array([[1, 2]], dtype=np.int64)})
+        assert j.size == path.stat().st_size
+    raw = path.read_bytes()
+    magic, jlen, blen, crc = struct.unpack_from("<4sIII", raw, 0)
+    assert magic == MAGIC == b"GVJ1" and HEADER.size == 16
+    assert len(raw) == 16 + jlen + blen
+    assert zlib.crc32(raw[16:]) == crc
+    doc = json.loads(raw[16 : 16 + jlen].decode("utf-8"))
+    assert doc["record"] == {"op": "x", "n": 1}
+    assert doc["arrays"] == [
+        {"name": "emb", "dtype": "<f8", "shape": [3]},
+        {"name": "ids", "dtype": "<i8", "shape": [1, 2]},
+    ]
+    assert raw[16 + jlen :] == np.arange(3, dtype="<f8").tobytes() + np.array([1, 2], dtype="<i8").tobytes()
+
+
+def test_journal_round_trip_and_reset(tmp_path: Path) -> None:
+    path = tmp_path / "sub" / "j"
+    arrays = {
+        "f4": np.linspace(0, 1, 6, dtype=np.float32).reshape(2, 3),
+        "f2": np.array([1.5, -2], dtype=np.float16),
+        "u1": np.array([0, 255], dtype=np.uint8),
+        "b": np.array([True, False]),
+        "empty": np.zeros((0, 4)),
+    }
+    with Journal(path) as j:
+        for i in range(3):
+            j.append({"i": i, "text": "é"}, arrays)
+        j.append({"last": True})
+    replay = Journal.replay(path)
+    got = list(replay)
+    assert [r for r, _ in got] == [{"i": 0, "text": "é"}, {"i": 1, "text": "é"}, {"i": 2, "text": "é"}, {"last": True}]
+    for _, arrs in got[:3]:
+        assert arrs.keys() == arrays.keys()
+        for name, a in arrays.items():
+            assert arrs[name].dtype == a.dtype and arrs[name].shape == a.shape
+            np.testing.assert_array_equal(arrs[name], a)
+    assert got[3][1] == {}
+    assert replay.records == 4 and replay.torn_bytes == 0 and replay.valid_bytes == path.stat().st_size
+
+    with Journal(path) as j:
+        j.reset([({"fresh": 1}, None)])
+        j.append({"fresh": 2})
+    assert [r for r, _ in Journal.replay(path)] == [{"fresh": 1}, {"fresh": 2}]
+    assert sorted(p.name for p in path.parent.iterdir()) == ["j"]  # no temporary file left
+    with Journal(path) as j:
+        j.truncate()
+    assert path.stat().st_size == 0 and list(Journal.replay(path)) == []
+
+
+def test_journal_refuses_what_it_cannot_store(tmp_path: Path) -> None:
+    with Journal(tmp_path / "j") as j:
+        with pytest.raises(ValueError, match="JSON"):
+            j.append({"x": float("nan")})
+        with pytest.raises(ValueError, match="dtype"):
+            j.append({"x": 1}, {"o": np.array(["a"], dtype=object)})
+        assert j.size == 0
+        j.close()
+        with pytest.raises(ValueError, match="closed"):
+            j.append({"x": 1})
+    with pytest.raises(FileNotFoundError, match="journal not found"):
+        Journal.replay(tmp_path / "missing")
+
+
+def test_journal_is_locked_while_open(tmp_path: Path) -> None:
+    path = tmp_path / "j"
+    with Journal(path):
+        with pytest.raises(ValueError, match="in use"):
+            Journal(path)
+    Journal(path).close()  # released on close
+
+
+# ---------------------------------------------------------------------------------------------- DurableDB
+
+
+def test_enrolls_survive_reopen_without_save(db_path: Path) -> None:
+    with DurableDB(db_path, MODEL, D) as ddb:
+        assert ddb.journal_path == journal_of(db_path)
+        ids = enroll_some(ddb, 20)
+        before = snapshot(ddb.db)
+    assert ids == list(range(20))
+    assert not db_path.exists()
+    with DurableDB(db_path, MODEL, D) as again:
+        assert_same(snapshot(again.db), before)
+        assert again.replayed == 20 and again.skipped == 0 and again.torn_bytes == 0
+        assert again.db.has_pose.sum() == 7
+        assert again.db.metadata[5] == {"frame": 5}
+        np.testing.assert_array_equal(again.db.poses[3], pose_of(3))
+        np.testing.assert_allclose(again.db.embeddings, unit_vectors(20), atol=1e-6)
+        summary = again.journal_summary()
+        assert summary["replayed"] == 20 and summary["torn_bytes"] == 0
+
+
+def test_save_compacts_and_later_enrolls_replay(db_path: Path) -> None:
+    with DurableDB(db_path, MODEL, D) as ddb:
+        enroll_some(ddb, 10)
+        assert journal_of(db_path).stat().st_size > 0
+        assert ddb.save() == db_path
+        assert journal_of(db_path).stat().st_size == 0  # no request keys: an empty journal
+        enroll_some(ddb, 5, seed=1, start=10)
+        before = snapshot(ddb.db)
+    assert len(list(Journal.replay(journal_of(db_path)))) == 5
+    assert len(PlaceDB.load(db_path)) == 10
+    with DurableDB(db_path, MODEL, D) as again:
+        assert_same(snapshot(again.db), before)
+        assert again.replayed == 5 and again.skipped == 0
+        assert len(again) == 15
+
+
+def test_crash_between_save_and_journal_reset_replays_without_duplicates(db_path: Path) -> None:
+    journal = journal_of(db_path)
+    with DurableDB(db_path, MODEL, D) as ddb:
+        enroll_some(ddb, 10)
+        assert ddb.remove(entry_ids=[3, 4]) == 2
+        assert ddb.enroll(unit_vectors(1, seed=5)[0], 9, request_key="c:1") == (10, False)
+        old_journal = journal.read_bytes()
+        ddb.save()
+        before = snapshot(ddb.db)
+    journal.write_bytes(old_journal)  # as if the crash came after the database file, before the journal reset
+    with DurableDB(db_path, MODEL, D) as again:
+        assert_same(snapshot(again.db), before)
+        assert len(again) == 9
+        assert again.replayed == 0 and again.skipped == 12
+        assert again.enroll(unit_vectors(1, seed=5)[0], 9, request_key="c:1") == (10, True)
+
+
+def test_remove_by_places_replays_as_entry_ids(db_path: Path) -> None:
+    """A remove of place 1 before a later enroll of place 1 must not remove that later entry on replay."""
+    journal = journal_of(db_path)
+    v = unit_vectors(3)
+    with DurableDB(db_path, MODEL, D) as ddb:
+        ddb.enroll(v[0], 1)
+        ddb.enroll(v[1], 2)
+        assert ddb.remove(places=[1]) == 1
+        assert ddb.enroll(v[2], 1) == (2, False)
+        old_journal = journal.read_bytes()
+        ddb.save()
+    journal.write_bytes(old_journal)
+    with DurableDB(db_path, MODEL, D) as again:
+        assert again.db.entry_ids.tolist() == [1, 2]
+        assert again.db.places.tolist() == [2, 1]
+
+
+@pytest.mark.parametrize(
+    "tail",
+    [b"\x00" * 7, b"GVJ1\x10\x00", b"junk" * 40, "half-record"],
+    ids=["zeros", "partial-header", "garbage", "half-record"],
+)
+def test_torn_tail_is_ignored_and_cut(db_path: Path, tail: bytes | str) -> None:
+    journal = journal_of(db_path)
+    with DurableDB(db_path, MODEL, D) as ddb:
+        enroll_some(ddb, 5)
+        before = snapshot(ddb.db)
+    size = journal.stat().st_size
+    if tail == "half-record":
+        rec = encode_record({"op": "enroll", "model_id": MODEL, "entry_id": 5}, {"embedding": unit_vectors(1)[0]})
+        tail = rec[: len(rec) // 2]
+    with journal.open("ab") as f:
+        f.write(tail)
+    with DurableDB(db_path, MODEL, D) as again:
+        assert_same(snapshot(again.db), before)
+        assert again.torn_bytes == len(tail) > 0
+        assert again.torn_reason
+        assert journal.stat().st_size == size  # cut off, so new records do not follow garbage
+        again.enroll(unit_vectors(1, seed=3)[0], 7)
+    with DurableDB(db_path, MODEL, D) as third:
+        assert len(third) == 6 and third.torn_bytes == 0
+
+
+@pytest.mark.parametrize("where", ["payload", "length", "magic"])
+def test_corrupt_middle_record_is_an_error(db_path: Path, where: str) -> None:
+    journal = journal_of(db_path)
+    with DurableDB(db_path, MODEL, D) as ddb:
+        enroll_some(ddb, 3)
+        ddb.save()
+        enroll_some(ddb, 5, seed=1, start=3)
+    offsets = record_offsets(journal)
+    assert len(offsets) == 5
+    raw = bytearray(journal.read_bytes())
+    flip = offsets[1] + {"payload": HEADER.size + 5, "length": 4, "magic": 0}[where]
+    raw[flip] ^= 0x20
+    journal.write_bytes(bytes(raw))
+    db_bytes = db_path.read_bytes()
+    with pytest.raises(ValueError, match=rf"{journal.name}.*corrupt at byte offset {offsets[1]}\b"):
+        DurableDB(db_path, MODEL, D)
+    assert db_path.read_bytes() == db_bytes
+    assert journal.read_bytes() == bytes(raw)  # nothing cut or rewritten either
+    with pytest.raises(ValueError, match=f"byte offset {offsets[1]}"):
+        list(Journal.replay(journal))
+    DurableDB(db_path.with_name("other.npz"), MODEL, D).close()  # the failed open released its lock
+    Journal(journal).close()
+
+
+def test_duplicate_request_key(db_path: Path) -> None:
+    journal = journal_of(db_path)
+    v = unit_vectors(3)
+    with DurableDB(db_path, MODEL, D) as ddb:
+        assert ddb.enroll(v[0], 0, request_key="ab12:1") == (0, False)
+        assert ddb.enroll(v[1], 0, request_key="ab12:2") == (1, False)
+        size = journal.stat().st_size
+        assert ddb.enroll(v[0], 0, request_key="ab12:1") == (0, True)
+        assert len(ddb) == 2 and journal.stat().st_size == size
+        assert ddb.remove(entry_ids=[1], request_key="ab12:3") == 1
+        assert ddb.remove(entry_ids=[1], request_key="ab12:3") == 1  # a retry: not an unknown-id error
+        with pytest.raises(ValueError, match="already used by a remove"):
+            ddb.enroll(v[2], 0, request_key="ab12:3")
+        with pytest.raises(ValueError, match="request_key"):
+            ddb.enroll(v[2], 0, request_key="")
+    with DurableDB(db_path, MODEL, D) as again:  # keys rebuilt from the journal
+        assert again.enroll(v[0], 0, request_key="ab12:1") == (0, True)
+        assert again.remove(entry_ids=[1], request_key="ab12:3") == 1
+        assert len(again) == 1
+        again.save()  # compaction keeps the keys
+        assert len(list(Journal.replay(journal))) == 1
+    with DurableDB(db_path, MODEL, D) as third:
+        assert third.enroll(v[0], 0, request_key="ab12:1") == (0, True)
+        assert third.enroll(v[1], 0, request_key="ab12:2") == (1, True)
+        assert third.enroll(v[2], 0, request_key="ab12:4") == (2, False)
+        assert len(third) == 2
+
+
+def test_request_keys_are_bounded(db_path: Path) -> None:
+    v = unit_vectors(4)
+    with DurableDB(db_path, MODEL, D, max_request_keys=2) as ddb:
+        for i in range(4):
+            ddb.enroll(v[i], 0, request_key=f"k{i}")
+        assert ddb.journal_summary()["request_keys"] == 2
+        assert ddb.enroll(v[3], 0, request_key="k3") == (3, True)
+        assert ddb.enroll(v[0], 0, request_key="k0") == (4, False)  # forgotten
+
+
+def test_remove_is_journaled_and_checked_first(db_path: Path) -> None:
+    journal = journal_of(db_path)
+    with DurableDB(db_path, MODEL, D) as ddb:
+        enroll_some(ddb, 10)
+        assert ddb.remove(entry_ids=[2, 5]) == 2
+        assert ddb.remove(places=[3]) == 2  # entries 6, 7
+        assert ddb.remove(places=[99]) == 0
+        size = journal.stat().st_size
+        with pytest.raises(ValueError, match="unknown entry ids"):
+            ddb.remove(entry_ids=[1, 99])
+        with pytest.raises(ValueError, match="unknown entry ids"):
+            ddb.remove(entry_ids=[2])  # already removed
+        with pytest.raises(ValueError, match="exactly one"):
+            ddb.remove()
+        with pytest.raises(ValueError, match="integers"):
+            ddb.remove(places=[1.5])
+        assert journal.stat().st_size == size
+        before = snapshot(ddb.db)
+    assert before["ids"].tolist() == [0, 1, 3, 4, 8, 9]
+    with DurableDB(db_path, MODEL, D) as again:
+        assert_same(snapshot(again.db), before)
+        assert again.replayed == 12
+
+
+def test_other_model_is_refused(db_path: Path, tmp_path: Path) -> None:
+    with DurableDB(db_path, MODEL, D) as ddb:
+        enroll_some(ddb, 2)
+        ddb.save()
+    with pytest.raises(ValueError, match=f"built with model {MODEL}, but the model in use is other"):
+        DurableDB(db_path, "other", D)
+    with pytest.raises(ValueError, match="dimensional"):
+        DurableDB(db_path, MODEL, D + 1)
+
+    journal = tmp_path / "foreign.journal"
+    with DurableDB(tmp_path / "a.npz", MODEL, D, journal_path=journal) as ddb:
+        enroll_some(ddb, 2)
+    with pytest.raises(ValueError, match=rf"foreign\.journal was written for model '{MODEL}'.*in use is 'other'"):
+        DurableDB(tmp_path / "b.npz", "other", D, journal_path=journal)
+    assert not (tmp_path / "b.npz").exists()
+
+
+def test_journal_of_an_older_database_is_refused(db_path: Path, tmp_path: Path) -> None:
+    """A journal that continues past the database file's next id does not belong to it."""
+    with DurableDB(db_path, MODEL, D) as ddb:
+        enroll_some(ddb, 2)
+        ddb.save()
+        shutil.copy(db_path, tmp_path / "old.npz")
+        enroll_some(ddb, 2, seed=1, start=2)
+        ddb.save()
+        enroll_some(ddb, 1, seed=2, start=4)
+    shutil.copy(tmp_path / "old.npz", db_path)
+    with pytest.raises(ValueError, match="next entry id is 2"):
+        DurableDB(db_path, MODEL, D)
+
+
+def test_invalid_enroll_is_refused_before_journaling(db_path: Path) -> None:
+    journal = journal_of(db_path)
+    v = unit_vectors(1)[0]
+    with DurableDB(db_path, MODEL, D) as ddb:
+        ddb.enroll(v, 0)
+        size = journal.stat().st_size
+        bad_calls = [
+            ({"embedding": np.ones(D + 1), "place": 0}, "dimension"),
+            ({"embedding": np.where(np.arange(D) == 2, np.nan, v), "place": 0}, "finite"),
+            ({"embedding": np.zeros(D), "place": 0}, "non-zero"),
+            ({"embedding": np.ones((2, D)), "place": [0, 1]}, "one"),
+            ({"embedding": v, "place": -1}, "non-negative"),
+            ({"embedding": v, "place": 1.5}, "integers"),
+            ({"embedding": v, "place": 0, "pose": np.eye(3)}, "shape"),
+            ({"embedding": v, "place": 0, "pose": np.full((4, 4), np.inf)}, "finite"),
+            ({"embedding": v, "place": 0, "metadata": {"x": object()}}, "JSON"),
+            ({"embedding": ["a"] * D, "place": 0}, "numeric"),
+        ]
+        for kwargs, message in bad_calls:
+            with pytest.raises(ValueError, match=message):
+                ddb.enroll(**kwargs)
+        assert journal.stat().st_size == size and len(ddb) == 1 and ddb.db.next_id == 1
+        assert ddb.enroll(v, 0) == (1, False)
+
+
+def test_kill_9_loses_nothing_acknowledged(db_path: Path, tmp_path: Path) -> None:
+    if not hasattr(signal, "SIGKILL"):
+        pytest.skip("needs SIGKILL")
+    script = textwrap.dedent(
+        f"""
+        import sys
+        import numpy as np
+        from vpr.service.journal import DurableDB
+
+        ddb = DurableDB(sys.argv[1], {MODEL!r}, {D})
+        rng = np.random.default_rng(0)
+        for i in range(20000):
+            entry_id, _ = ddb.enroll(rng.standard_normal({D}), i % 7, metadata={{"i": i}}, request_key=f"c:{{i}}")
+            print(entry_id, flush=True)
+        """
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script, str(db_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    lines: queue.Queue[str] = queue.Queue()
+    reader = threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True)
+    reader.start()
+    acked: list[int] = []
+    try:
+        while len(acked) < 50:
+            try:
+                line = lines.get(timeout=15)
+            except queue.Empty:
+                proc.kill()
+                pytest.fail(f"the child acknowledged only {len(acked)} enrolls; stderr: {proc.stderr.read()}")
+            acked.append(int(line))
+        os.kill(proc.pid, signal.SIGKILL)
+        assert proc.wait(timeout=15) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=15)
+        proc.stdout.close()
+        proc.stderr.close()
+    assert acked == list(range(50))
+    with DurableDB(db_path, MODEL, D) as ddb:
+        ids = ddb.db.entry_ids.tolist()
+        assert set(acked) <= set(ids)
+        assert ids == list(range(len(ids)))
+        assert ddb.db.metadata[:50] == [{"i": i} for i in range(50)]
+        assert ddb.enroll(unit_vectors(1)[0], 0, request_key="c:49") == (49, True)
+
+
+def test_concurrent_enrolls(db_path: Path) -> None:
+    ddb = DurableDB(db_path, MODEL, D)
+    vectors = unit_vectors(200)
+    results: list[list[int]] = [[] for _ in range(4)]
+    errors: list[BaseException] = []
+    barrier = threading.Barrier(4)
+
+    def work(t: int) -> None:
+        try:
+            barrier.wait(timeout=10)
+            for i in range(50):
+                entry_id, dup = ddb.enroll(vectors[t * 50 + i], t, metadata={"t": t, "i": i}, request_key=f"{t}:{i}")
+                assert not dup
+                results[t].append(entry_id)
+        except BaseException as exc:  # reported by the main thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=60)
+    assert not errors, errors
+    all_ids = sorted(i for r in results for i in r)
+    assert all_ids == list(range(200))
+    assert len(ddb) == 200
+    before = snapshot(ddb.db)
+    ddb.close()
+    with DurableDB(db_path, MODEL, D) as again:
+        assert_same(snapshot(again.db), before)
+        assert again.replayed == 200
+        for t, ids in enumerate(results):
+            rows = again.db.rows_of(ids)
+            assert again.db.places[rows].tolist() == [t] * 50
+            assert [again.db.metadata[r] for r in rows] == [{"t": t, "i": i} for i in range(50)]
+            np.testing.assert_allclose(again.db.embeddings[rows], vectors[t * 50 : t * 50 + 50], atol=1e-6)
