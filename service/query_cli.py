@@ -1,0 +1,128 @@
+"""``vpr-query``: send frames to a running ``vpr-serve`` and print what it recognises.
+
+    vpr-query data/tiny --condition night --camera left           # every frame of a dataset; Recall@1 at the end
+    vpr-query --rgb a.png --depth a_depth.png --labels a_labels.png --intrinsics 160,160,159.5,119.5
+    vpr-query --ping | --info | --stats
+
+Depth files are 16-bit PNGs in millimetres (0 = no reading); labels are 8-bit PNGs of class ids.
+Errors print ``vpr-query: error: <message>`` and exit 2 (no reply in time: exit 3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vpr.runtime.readers import open_dataset
+from vpr.runtime.readers.cli import _values
+from vpr.service.client import Client, ServiceError
+from vpr.service.server import DEFAULT_BIND
+
+
+def _read(path: Path, flags: int, what: str) -> np.ndarray:
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} file not found: {path}")
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise ValueError(f"{path} is not a readable image ({what})")
+    return img
+
+
+def _files(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, list[float]]:
+    rgb = _read(args.rgb, cv2.IMREAD_COLOR, "rgb")[:, :, ::-1].copy()
+    raw = _read(args.depth, cv2.IMREAD_UNCHANGED, "depth")
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        got = f"{raw.dtype} {raw.shape}"
+        raise ValueError(f"{args.depth} must be a 16-bit single-channel PNG of millimetres, got {got}")
+    labels = _read(args.labels, cv2.IMREAD_UNCHANGED, "labels") if args.labels else None
+    try:
+        intr = [float(v) for v in args.intrinsics.split(",")]
+    except ValueError:
+        intr = []
+    if len(intr) != 4:
+        raise ValueError(f"--intrinsics takes fx,fy,cx,cy, got {args.intrinsics!r}")
+    return rgb, raw, labels, intr
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="vpr-query", description="Query a running vpr-serve with frames.")
+    p.add_argument("dataset", type=Path, nargs="?", help="a dataset folder: send every (filtered) frame")
+    p.add_argument("--connect", default=DEFAULT_BIND, help="the server's endpoint")
+    for flag in ("--condition", "--camera", "--sequence"):
+        p.add_argument(flag, action="append", metavar="A,B", help=f"dataset filter ({flag[2:]}s, comma-separated)")
+    p.add_argument("--rgb", type=Path, help="one frame: colour image file")
+    p.add_argument("--depth", type=Path, help="one frame: 16-bit depth PNG, millimetres")
+    p.add_argument("--labels", type=Path, help="one frame: 8-bit label PNG")
+    p.add_argument("--intrinsics", help="one frame: fx,fy,cx,cy")
+    p.add_argument("-k", type=int, default=5, help="matches per query")
+    p.add_argument("--ping", action="store_true", help="only check the server answers")
+    p.add_argument("--info", action="store_true", help="print the server's model and database")
+    p.add_argument("--stats", action="store_true", help="print the server's request counts and latency")
+    p.add_argument("--timeout-ms", type=int, default=5000, help="wait this long for each reply")
+    p.add_argument("--retries", type=int, default=2, help="re-send this many times after a timeout")
+    p.add_argument("--json", action="store_true", help="print JSON lines")
+    args = p.parse_args(argv)
+    try:
+        with Client(args.connect, timeout_ms=args.timeout_ms, retries=args.retries) as c:
+            if args.ping or args.info or args.stats:
+                op = "ping" if args.ping else "info" if args.info else "stats"
+                reply = c.request(op)
+                if op == "info":
+                    reply.pop("classes", None)
+                print(json.dumps(reply) if args.json else "\n".join(f"{k:<14} {v}" for k, v in reply.items()))
+                return 0
+            if args.dataset is None:
+                if not (args.rgb and args.depth and args.intrinsics):
+                    p.error("give a DATASET, or --rgb, --depth and --intrinsics (and --labels)")
+                rgb, depth, labels, intr = _files(args)
+                print(json.dumps(c.query(rgb, depth, intr, labels=labels, k=args.k)))
+                return 0
+            return _dataset(c, args)
+    except TimeoutError as exc:
+        print(f"vpr-query: error: {exc}", file=sys.stderr)
+        return 3
+    except (ValueError, FileNotFoundError, ServiceError) as exc:
+        print(f"vpr-query: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _dataset(c: Client, args: argparse.Namespace) -> int:
+    ds = open_dataset(args.dataset)
+    cond, cam, seq = _values(args.condition), _values(args.camera), _values(args.sequence)
+    if cond is not None or cam is not None or seq is not None:
+        ds = ds.select(conditions=cond, cameras=cam, sequences=seq)
+    hits, round_trips = [], []
+    for frame in ds:
+        t0 = time.perf_counter()
+        r = c.query(frame.rgb, frame.depth, frame.intrinsics.as_tuple(), labels=frame.labels, k=args.k)
+        round_trips.append(1e3 * (time.perf_counter() - t0))
+        best = r["matches"][0] if r["matches"] else None
+        if frame.meta.place >= 0 and best is not None:
+            hits.append(best["place"] == frame.meta.place)
+        if args.json:
+            print(json.dumps({"frame": frame.meta.index, "place": frame.meta.place, "best": best}))
+        else:
+            score = f"{best['place']} (score {best['score']:.2f})" if best else "-"
+            print(f"{frame.meta.sequence}/{frame.meta.camera}/{frame.meta.index}: place {frame.meta.place} -> {score}")
+    summary = {
+        "queries": len(round_trips),
+        "recall@1": float(np.mean(hits)) if hits else None,
+        "round_trip_ms_median": float(np.median(round_trips)) if round_trips else None,
+    }
+    print(
+        json.dumps(summary)
+        if args.json
+        else "  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in summary.items())
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,344 @@
+"""``vpr-serve``: the ZeroMQ request/reply service (protocol: ``docs/protocol.md``).
+
+    vpr-serve --db places.npz [--model model.onnx] [--bind tcp://127.0.0.1:5555] [--workers 2]
+    vpr-serve keys --out keys/ --name robot1        # a CURVE key pair (zmq.auth)
+
+A ROUTER front end (clients: REQ, or DEALER sending an empty delimiter frame first) feeds a pool of
+worker threads through an in-process DEALER (``zmq.proxy_steerable``); onnxruntime and OpenCV release
+the GIL, so one slow request does not hold up the others. Every request is validated
+(``vpr.service.protocol``); a bad one gets an error reply and the server goes on. Enrolments and removals
+go through ``vpr.service.journal.DurableDB``: journaled and fsynced before the reply, replayed on start,
+compacted into ``places.npz`` by ``save`` and on SIGTERM/SIGINT.
+
+Without ``--db`` the server works on ``./places.npz``, copied from the shipped demo database the first
+time, so that enrolments are never written into the installed package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import shutil
+import signal
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zmq
+import zmq.auth
+from zmq.auth.thread import ThreadAuthenticator
+
+from vpr.runtime import default_db_path, default_model_path
+from vpr.runtime.classes import class_table_json
+from vpr.runtime.embedder import Embedder
+from vpr.runtime.recognizer import STAGES, Recognizer
+from vpr.service import protocol as P
+from vpr.service.journal import DurableDB
+
+log = logging.getLogger("vpr.service")
+DEFAULT_BIND = "tcp://127.0.0.1:5555"
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    bind: str = DEFAULT_BIND
+    workers: int = 2
+    k: int = 5  # matches per query when the request names no k
+    onnx_threads: int = 1  # onnxruntime threads per worker
+    limits: P.Limits = field(default_factory=P.Limits)
+    curve_secret_file: Path | None = None  # the server's secret key file (zmq.auth format)
+    curve_clients: Path | None = None  # folder of allowed client public keys (*.key)
+    latency_window: int = 10_000  # requests kept for the stats percentiles
+
+
+class Service:
+    """The request handler, without sockets: frames in, reply bytes out; never raises."""
+
+    def __init__(self, embedder: Embedder, db: DurableDB, config: ServeConfig | None = None) -> None:
+        self.config = config or ServeConfig()
+        self.embedder, self.ddb = embedder, db
+        self.recognizer = Recognizer(embedder, db.db, k=self.config.k)
+        self._lock = threading.Lock()
+        self._counts: collections.Counter[str] = collections.Counter()
+        self._latency: dict[str, collections.deque[float]] = {
+            s: collections.deque(maxlen=self.config.latency_window) for s in (*STAGES, "total", "request")
+        }
+        self.started = time.time()
+
+    def handle(self, frames: Sequence[bytes], peer: str = "") -> bytes:
+        t0 = time.perf_counter()
+        request_id = None
+        op = "?"
+        try:
+            req = P.decode_request(frames, self.config.limits)
+            request_id, op = req.id, req.op
+            reply = P.encode_reply(req.id, getattr(self, f"_op_{req.op}")(req, peer))
+            outcome = "ok"
+        except P.ProtocolError as exc:
+            rid = request_id if exc.request_id is None else exc.request_id
+            reply, outcome = P.encode_error(rid, exc.code, exc.message), exc.code
+        except ValueError as exc:  # a value the database or graph builder refused
+            reply, outcome = P.encode_error(request_id, P.BAD_FIELD, str(exc)), P.BAD_FIELD
+        except Exception:  # a bug must not take the server down: log it, answer, go on
+            log.exception("internal error handling op %s id %r from %s", op, request_id, peer)
+            reply, outcome = P.encode_error(request_id, P.INTERNAL, "internal error; the server logged it"), P.INTERNAL
+        ms = 1e3 * (time.perf_counter() - t0)
+        with self._lock:
+            self._counts[f"{op}:{outcome}"] += 1
+            self._latency["request"].append(ms)
+        level = logging.DEBUG if outcome == "ok" else logging.WARNING
+        log.log(level, "op=%s id=%r peer=%s -> %s in %.1f ms", op, request_id, peer, outcome, ms)
+        return reply
+
+    # -- ops ----------------------------------------------------------------------------------------
+
+    def _op_ping(self, req: P.Request, peer: str) -> dict:
+        return {"pong": True}
+
+    def _op_info(self, req: P.Request, peer: str) -> dict:
+        return {
+            "model_id": self.embedder.model_id,
+            "embedding_dim": self.embedder.dim,
+            "kmax": self.embedder.kmax,
+            "classes": class_table_json(),
+            "db_size": len(self.ddb.db),
+            "protocol": P.PROTOCOL_VERSION,
+        }
+
+    def _need_labels(self, req: P.Request) -> None:
+        assert req.frame is not None
+        if req.frame.labels is None:
+            raise P.ProtocolError(
+                P.NO_LABELS, "the frame has no labels and this server has no segmenter: send labels", req.id
+            )
+
+    def _op_query(self, req: P.Request, peer: str) -> dict:
+        self._need_labels(req)
+        if len(self.ddb.db) == 0:
+            raise P.ProtocolError(P.NOT_FOUND, "the place database is empty: enroll frames first", req.id)
+        with self.ddb.lock:  # queries read the arrays that enroll/remove replace
+            r = self.recognizer.recognize(req.frame, req.k)
+        self._record(r.timings_ms)
+        out = r.to_json()
+        return {
+            "matches": out["matches"],
+            "calibrated": out["calibrated"],
+            "timings": out["timings_ms"],
+            "num_nodes": out["num_nodes"],
+            "dropped": out["dropped"],
+        }
+
+    def _op_enroll(self, req: P.Request, peer: str) -> dict:
+        self._need_labels(req)
+        t0 = time.perf_counter()
+        e, _, timings = self.recognizer.embed(req.frame)
+        client = str(req.header.get("client") or peer)
+        entry, duplicate = self.ddb.enroll(e, req.place, req.pose, req.metadata, request_key=f"{client}:{req.id!r}")
+        timings["journal"] = 1e3 * (time.perf_counter() - t0) - timings["graph"] - timings["embed"]
+        return {"entry_id": entry, "duplicate": duplicate, "db_size": len(self.ddb.db), "timings": timings}
+
+    def _op_remove(self, req: P.Request, peer: str) -> dict:
+        client = str(req.header.get("client") or peer)
+        if req.entry_ids is not None:
+            with self.ddb.lock:
+                unknown = sorted(set(req.entry_ids) - set(self.ddb.db.entry_ids.tolist()))
+            if unknown:
+                shown = ", ".join(map(str, unknown[:10])) + (" ..." if len(unknown) > 10 else "")
+                raise P.ProtocolError(P.NOT_FOUND, f"no entries with ids {shown}; nothing removed", req.id)
+        n = self.ddb.remove(entry_ids=req.entry_ids, places=req.places, request_key=f"{client}:{req.id!r}")
+        return {"removed": n, "db_size": len(self.ddb.db)}
+
+    def _op_save(self, req: P.Request, peer: str) -> dict:
+        path = self.ddb.save()
+        return {"path": str(path), "db_size": len(self.ddb.db)}
+
+    def _op_stats(self, req: P.Request, peer: str) -> dict:
+        with self._lock:
+            counts = dict(self._counts)
+            lat = {s: list(v) for s, v in self._latency.items()}
+        pct = {
+            s: {
+                "count": len(v),
+                "p50": float(np.percentile(v, 50)),
+                "p90": float(np.percentile(v, 90)),
+                "p99": float(np.percentile(v, 99)),
+            }
+            for s, v in lat.items()
+            if v
+        }
+        uptime = time.time() - self.started
+        return {"requests": counts, "latency_ms": pct, "db_size": len(self.ddb.db), "uptime_s": uptime}
+
+    def _record(self, timings: dict[str, float]) -> None:
+        with self._lock:
+            for s, v in timings.items():
+                if s in self._latency:
+                    self._latency[s].append(v)
+
+
+class Server:
+    """Sockets and threads around a ``Service``. ``start()`` returns the bound endpoint (``tcp://127.0.0.1:0``
+    binds a free port); ``stop()`` ends the workers and, with ``save``, compacts the database."""
+
+    def __init__(self, service: Service, config: ServeConfig | None = None, context: zmq.Context | None = None) -> None:
+        self.service = service
+        self.config = config or service.config
+        if self.config.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.config.workers}")
+        self.ctx = context or zmq.Context.instance()
+        self._backend = f"inproc://vpr-workers-{uuid.uuid4().hex}"
+        self._control = f"inproc://vpr-control-{uuid.uuid4().hex}"
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._auth = None
+        self.endpoint: str | None = None
+
+    def _frontend(self) -> zmq.Socket:
+        s = self.ctx.socket(zmq.ROUTER)
+        s.setsockopt(zmq.LINGER, 0)
+        s.setsockopt(zmq.MAXMSGSIZE, self.config.limits.max_message_bytes)
+        s.setsockopt(zmq.ROUTER_HANDOVER, 1)  # a retrying client that reuses its identity takes over
+        if self.config.curve_secret_file is not None:
+            if self.config.curve_clients is None or not Path(self.config.curve_clients).is_dir():
+                raise ValueError("CURVE needs --curve-clients, a folder of allowed client public keys")
+            public, secret = zmq.auth.load_certificate(str(self.config.curve_secret_file))
+            if secret is None:
+                raise ValueError(f"{self.config.curve_secret_file} holds no secret key (use the .key_secret file)")
+            self._auth = ThreadAuthenticator(self.ctx)
+            self._auth.start()
+            self._auth.configure_curve(domain="*", location=str(self.config.curve_clients))
+            s.curve_secretkey, s.curve_publickey, s.curve_server = secret, public, True
+        try:
+            s.bind(self.config.bind)
+        except zmq.ZMQError as exc:
+            s.close()
+            raise ValueError(f"cannot bind {self.config.bind}: {exc}") from exc
+        return s
+
+    def start(self) -> str:
+        frontend = self._frontend()
+        self.endpoint = frontend.getsockopt_string(zmq.LAST_ENDPOINT)
+        backend = self.ctx.socket(zmq.DEALER)
+        backend.setsockopt(zmq.LINGER, 0)
+        backend.bind(self._backend)
+        control = self.ctx.socket(zmq.PAIR)
+        control.bind(self._control)
+
+        def proxy() -> None:
+            try:
+                zmq.proxy_steerable(frontend, backend, None, control)
+            except zmq.ContextTerminated:
+                pass
+            finally:
+                for s in (frontend, backend, control):
+                    s.close(linger=0)
+
+        self._threads = [threading.Thread(target=proxy, name="vpr-proxy", daemon=True)]
+        self._threads += [
+            threading.Thread(target=self._worker, args=(i,), name=f"vpr-worker-{i}", daemon=True)
+            for i in range(self.config.workers)
+        ]
+        for t in self._threads:
+            t.start()
+        log.info("serving on %s with %d workers", self.endpoint, self.config.workers)
+        return self.endpoint
+
+    def _worker(self, i: int) -> None:
+        sock = self.ctx.socket(zmq.REP)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(self._backend)
+        poller = zmq.Poller()
+        poller.register(sock, zmq.POLLIN)
+        try:
+            while not self._stop.is_set():
+                if not poller.poll(100):
+                    continue
+                frames = sock.recv_multipart(copy=True)
+                sock.send(self.service.handle(frames, peer=f"worker{i}"))
+        finally:
+            sock.close(linger=0)
+
+    def stop(self, save: bool = True) -> None:
+        self._stop.set()
+        ctl = self.ctx.socket(zmq.PAIR)
+        ctl.setsockopt(zmq.LINGER, 0)
+        ctl.connect(self._control)
+        ctl.send(b"TERMINATE")
+        ctl.close()
+        for t in self._threads:
+            t.join(timeout=5)
+        if self._auth is not None:
+            self._auth.stop()
+        if save:
+            path = self.service.ddb.save()
+            log.info("saved %d entries to %s", len(self.service.ddb.db), path)
+        self.service.ddb.close()
+
+
+def open_service(model: str | Path | None, db: str | Path | None, config: ServeConfig) -> Service:
+    """Load the model and the (journaled) database; without ``db``, ``./places.npz`` seeded from the demo."""
+    embedder = Embedder(model or default_model_path(), threads=config.onnx_threads)
+    if db is None:
+        db = Path("places.npz")
+        if not db.exists():
+            shutil.copyfile(default_db_path(), db)
+            log.info("copied the shipped demo database to %s", db)
+    db = Path(db)
+    if not db.exists():
+        log.info("%s does not exist: starting an empty database", db)
+    ddb = DurableDB(db, embedder.model_id, embedder.dim)
+    return Service(embedder, ddb, config)
+
+
+def _keys(argv: Sequence[str]) -> int:
+    p = argparse.ArgumentParser(prog="vpr-serve keys", description="Create a CURVE key pair (zmq.auth format).")
+    p.add_argument("--out", type=Path, required=True, help="folder to write NAME.key and NAME.key_secret to")
+    p.add_argument("--name", required=True, help="name of the key pair, e.g. server or robot1")
+    args = p.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    public, secret = zmq.auth.create_certificates(str(args.out), args.name)
+    print(f"public key {public}\nsecret key {secret} (keep it private)")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["keys"]:
+        return _keys(argv[1:])
+    p = argparse.ArgumentParser(prog="vpr-serve", description="Serve place recognition over ZeroMQ (docs/protocol.md).")
+    p.add_argument("--db", type=Path, help="places.npz to serve and enrol into (default: ./places.npz from the demo)")
+    p.add_argument("--model", type=Path, help="ONNX model from vpr-export (default: the shipped model)")
+    p.add_argument("--bind", default=DEFAULT_BIND, help="ZeroMQ endpoint to bind")
+    p.add_argument("--workers", type=int, default=ServeConfig.workers, help="worker threads")
+    p.add_argument("--curve-secret-file", type=Path, help="server secret key file: turns on CURVE encryption")
+    p.add_argument("--curve-clients", type=Path, help="folder of allowed client public keys (with CURVE)")
+    p.add_argument("--log-level", choices=("debug", "info", "warning"), default="info", help="logging level")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    config = ServeConfig(
+        bind=args.bind, workers=args.workers, curve_secret_file=args.curve_secret_file, curve_clients=args.curve_clients
+    )
+    try:
+        server = Server(open_service(args.model, args.db, config), config)
+        endpoint = server.start()
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"vpr-serve: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"vpr-serve: serving on {endpoint} (Ctrl-C to stop and save)", flush=True)
+    done = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: done.set())
+    while not done.wait(0.5):
+        pass
+    server.stop(save=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

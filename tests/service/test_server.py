@@ -1,0 +1,267 @@
+"""vpr-serve end to end on loopback: ops, bad requests, concurrency, retries, kill -9, SIGTERM, CURVE."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zmq
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from vpr.runtime.placedb import PlaceDB
+from vpr.runtime.readers import open_dataset
+from vpr.service import protocol as P
+from vpr.service.client import Client, ServiceError
+from vpr.service.server import ServeConfig, Server, open_service
+
+
+@pytest.fixture(scope="module")
+def frames(tiny_world):
+    return list(open_dataset(tiny_world))
+
+
+@pytest.fixture
+def server(tiny_model, tmp_path):
+    cfg = ServeConfig(bind="tcp://127.0.0.1:0", workers=2)
+    srv = Server(open_service(tiny_model, tmp_path / "places.npz", cfg), cfg)
+    srv.start()
+    yield srv
+    srv.stop(save=False)
+
+
+def _client(endpoint: str, **kw) -> Client:
+    return Client(endpoint, timeout_ms=kw.pop("timeout_ms", 10000), retries=kw.pop("retries", 1), **kw)
+
+
+def _send(c: Client, f, op: str = "query", **kw) -> dict:
+    return getattr(c, op)(f.rgb, f.depth, f.intrinsics.as_tuple(), labels=f.labels, **kw)
+
+
+def test_enrolled_frames_are_found_and_every_op_answers(server, frames):
+    with _client(server.endpoint) as c:
+        assert c.ping()["pong"] is True
+        info = c.info()
+        assert info["model_id"] == server.service.embedder.model_id and info["db_size"] == 0
+        assert info["kmax"] == 50 and len(info["classes"]) == 18
+        with pytest.raises(ServiceError) as exc:
+            _send(c, frames[0])
+        assert exc.value.code == P.NOT_FOUND  # empty database
+        pose = np.eye(4)
+        for i, f in enumerate(frames[:12]):
+            r = _send(c, f, "enroll", place=f.meta.place, pose=pose, metadata={"i": i})
+            assert r["entry_id"] == i and r["duplicate"] is False
+        for i, f in enumerate(frames[:12]):
+            r = _send(c, f, k=3)
+            assert r["matches"][0]["entry_id"] == i and r["matches"][0]["metadata"] == {"i": i}
+            assert r["matches"][0]["place"] == f.meta.place and len(r["matches"]) == 3
+            assert {"graph", "embed", "query"} <= set(r["timings"])
+        assert c.remove(places=[frames[0].meta.place])["removed"] >= 1
+        with pytest.raises(ServiceError) as exc:
+            c.remove(entry_ids=[999])
+        assert exc.value.code == P.NOT_FOUND
+        stats = c.stats()
+        assert stats["requests"]["enroll:ok"] == 12 and stats["latency_ms"]["embed"]["count"] == 12
+        saved = c.save()
+        assert Path(saved["path"]).is_file() and PlaceDB.load(saved["path"]).summary()["entries"] == saved["db_size"]
+
+
+def test_frames_without_labels_get_a_clear_error(server, frames):
+    f = frames[0]
+    with _client(server.endpoint) as c:
+        with pytest.raises(ServiceError) as exc:
+            c.query(f.rgb, f.depth, f.intrinsics.as_tuple())
+        assert exc.value.code == P.NO_LABELS and "labels" in exc.value.message
+
+
+def test_a_retried_enrolment_is_not_enrolled_twice(server, frames):
+    f = frames[3]
+    with _client(server.endpoint, client_id="robot-7") as c:
+        msg = P.encode_request(
+            "enroll",
+            41,
+            rgb=f.rgb,
+            depth=f.depth,
+            labels=f.labels,
+            intrinsics=list(f.intrinsics.as_tuple()),
+            place=2,
+            client="robot-7",
+        )
+        first, again = c.send_frames(msg), c.send_frames(msg)
+    assert first["ok"] and again["ok"] and again["entry_id"] == first["entry_id"] and again["duplicate"] is True
+    assert len(server.service.ddb.db) == 1
+
+
+def test_bad_requests_get_error_replies_and_the_server_goes_on(server, frames):
+    ctx = zmq.Context.instance()
+    s = ctx.socket(zmq.REQ)
+    s.setsockopt(zmq.LINGER, 0)
+    s.setsockopt(zmq.RCVTIMEO, 10000)
+    s.connect(server.endpoint)
+    cases = [
+        [b"not json"],
+        [json.dumps({"v": 1, "op": "query", "id": 1}).encode()],
+        [json.dumps({"v": 2, "op": "ping", "id": 1}).encode()],
+        [json.dumps({"v": 1, "op": "fly", "id": 1}).encode()],
+        [json.dumps({"v": 1, "op": "ping", "id": 1}).encode(), b"extra"],
+        [
+            json.dumps(
+                {
+                    "v": 1,
+                    "op": "query",
+                    "id": 5,
+                    "intrinsics": [1, 1, 1, 1],
+                    "arrays": [{"name": "rgb", "encoding": "raw", "dtype": "uint8", "shape": [100000, 100000, 3]}],
+                }
+            ).encode(),
+            b"x",
+        ],
+    ]
+    for frames_ in cases:
+        s.send_multipart(frames_)
+        reply = json.loads(s.recv())
+        assert reply["ok"] is False and reply["error"]["code"] in P.ERROR_CODES
+    s.close()
+    with _client(server.endpoint) as c:
+        assert c.ping()["pong"] is True
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.binary(max_size=64), min_size=1, max_size=4))
+def test_fuzzed_messages_each_get_one_error_reply(server, junk):
+    s = zmq.Context.instance().socket(zmq.REQ)
+    s.setsockopt(zmq.LINGER, 0)
+    s.setsockopt(zmq.RCVTIMEO, 10000)
+    s.connect(server.endpoint)
+    try:
+        s.send_multipart(junk)
+        reply = json.loads(s.recv())
+    finally:
+        s.close()
+    assert reply["ok"] is False or reply.get("pong") is True
+
+
+def test_concurrent_clients_each_get_their_own_answers(server, frames):
+    with _client(server.endpoint) as c:
+        for f in frames[:8]:
+            _send(c, f, "enroll", place=f.meta.place)
+    errors: list[str] = []
+
+    def run(offset: int) -> None:
+        with _client(server.endpoint) as c:
+            for j in range(10):
+                i = (offset + j) % 8
+                r = _send(c, frames[i], k=1)
+                if r["matches"][0]["entry_id"] != i:
+                    errors.append(f"client {offset} asked for frame {i}, got entry {r['matches'][0]['entry_id']}")
+
+    threads = [threading.Thread(target=run, args=(o,)) for o in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert not errors and not any(t.is_alive() for t in threads)
+
+
+def test_a_client_gives_up_after_bounded_retries():
+    port = _free_port()  # nobody listens there
+    t0 = time.monotonic()
+    with Client(f"tcp://127.0.0.1:{port}", timeout_ms=150, retries=2) as c:
+        with pytest.raises(TimeoutError, match="3 tries"):
+            c.ping()
+    assert time.monotonic() - t0 < 5
+
+
+def _free_port() -> int:
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        return sk.getsockname()[1]
+
+
+def _spawn(model: Path, db: Path, port: int) -> subprocess.Popen:
+    cmd = [
+        sys.executable,
+        "-m",
+        "vpr.service.server",
+        "--db",
+        str(db),
+        "--model",
+        str(model),
+        "--bind",
+        f"tcp://127.0.0.1:{port}",
+        "--log-level",
+        "warning",
+    ]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_up(port: int) -> None:
+    with Client(f"tcp://127.0.0.1:{port}", timeout_ms=500, retries=40) as c:
+        c.ping()
+
+
+def test_acknowledged_enrolments_survive_kill_9(tiny_model, frames, tmp_path):
+    db, port = tmp_path / "places.npz", _free_port()
+    proc = _spawn(tiny_model, db, port)
+    acked: list[int] = []
+    try:
+        _wait_up(port)
+        with _client(f"tcp://127.0.0.1:{port}", timeout_ms=3000, retries=0) as c:
+            for i in range(20):
+                f = frames[i % len(frames)]
+                acked.append(_send(c, f, "enroll", place=f.meta.place)["entry_id"])
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not db.exists()  # never saved: everything is in the journal
+    proc = _spawn(tiny_model, db, port)
+    try:
+        _wait_up(port)
+        with _client(f"tcp://127.0.0.1:{port}") as c:
+            assert c.info()["db_size"] == len(acked) == 20
+        proc.send_signal(signal.SIGTERM)  # a clean stop saves
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    saved = PlaceDB.load(db)
+    assert sorted(saved.entry_ids.tolist()) == sorted(acked)
+
+
+def test_curve_lets_only_allowed_clients_in(tiny_model, frames, tmp_path):
+    import zmq.auth
+
+    keys, allowed = tmp_path / "keys", tmp_path / "allowed"
+    keys.mkdir()
+    allowed.mkdir()
+    zmq.auth.create_certificates(str(keys), "server")
+    zmq.auth.create_certificates(str(keys), "robot")
+    zmq.auth.create_certificates(str(keys), "stranger")
+    os.replace(keys / "robot.key", allowed / "robot.key")
+    cfg = ServeConfig(
+        bind="tcp://127.0.0.1:0", workers=1, curve_secret_file=keys / "server.key_secret", curve_clients=allowed
+    )
+    srv = Server(open_service(tiny_model, tmp_path / "places.npz", cfg), cfg)
+    endpoint = srv.start()
+    try:
+        with Client(endpoint, timeout_ms=5000, curve=(keys / "server.key", keys / "robot.key_secret")) as c:
+            assert c.ping()["pong"] is True
+        stranger = (keys / "server.key", keys / "stranger.key_secret")
+        with Client(endpoint, timeout_ms=300, retries=1, curve=stranger) as c:
+            with pytest.raises(TimeoutError):
+                c.ping()
+        with Client(endpoint, timeout_ms=300, retries=0) as c, pytest.raises(TimeoutError):
+            c.ping()  # no CURVE at all: nothing
+    finally:
+        srv.stop(save=False)
