@@ -265,3 +265,26 @@ def test_curve_lets_only_allowed_clients_in(tiny_model, frames, tmp_path):
             c.ping()  # no CURVE at all: nothing
     finally:
         srv.stop(save=False)
+
+
+def test_vpr_query_sends_a_dataset_and_vpr_serve_makes_keys(server, frames, tiny_world, tmp_path, capsys):
+    from vpr.service.query_cli import main as query_main
+    from vpr.service.server import main as serve_main
+
+    with _client(server.endpoint) as c:
+        for f in frames:
+            if f.meta.condition == "day" and f.meta.camera == "forward":
+                _send(c, f, "enroll", place=f.meta.place)
+    argv = [str(tiny_world), "--connect", server.endpoint, "--condition", "day", "--camera", "forward", "--json"]
+    assert query_main(argv) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["queries"] == 8 and summary["recall@1"] == 1.0  # its own frames
+    assert query_main(["--connect", server.endpoint, "--info", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["db_size"] == 8
+    assert (
+        query_main(["--connect", f"tcp://127.0.0.1:{_free_port()}", "--ping", "--timeout-ms", "100", "--retries", "0"])
+        == 3
+    )
+    assert "no reply" in capsys.readouterr().err
+    assert serve_main(["keys", "--out", str(tmp_path / "k"), "--name", "robot"]) == 0
+    assert (tmp_path / "k" / "robot.key").is_file() and (tmp_path / "k" / "robot.key_secret").is_file()
