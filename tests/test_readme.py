@@ -12,7 +12,9 @@ def _commands() -> list[str]:
 def test_readme_has_the_two_setup_commands():
     cmds = _commands()
     assert len(cmds) == 2
-    assert any("vpr-sim --preset tiny" in c for c in cmds)
+    main = next(c for c in cmds if "vpr-sim --preset tiny" in c)
+    # the main job recognises with the shipped model in-process, then through the service and its client
+    assert "vpr-db eval data/tiny" in main and "vpr-serve" in main and "vpr-query data/tiny" in main
     assert any(c.endswith("python -m pytest") for c in cmds)
 
 
