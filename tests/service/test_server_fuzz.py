@@ -114,7 +114,7 @@ def test_mutated_frames(served, data):
 
 
 def test_nan_depth_everywhere_is_a_valid_frame_without_depth(served):
-    srv, frames, _, sock = served
+    _, frames, _, sock = served
     f = frames[1]
     msg = P.encode_request(
         "query",
@@ -129,7 +129,7 @@ def test_nan_depth_everywhere_is_a_valid_frame_without_depth(served):
 
 
 def test_the_server_is_still_correct_after_the_fuzzing(served):
-    srv, frames, valid, sock = served
+    _, frames, _, sock = served
     for i, f in enumerate(frames):
         msg = P.encode_request(
             "query",
