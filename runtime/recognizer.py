@@ -14,6 +14,8 @@ Imports numpy, OpenCV and onnxruntime only (through the graph builder and the em
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -67,9 +69,13 @@ class Recognizer:
     embedder: the model.
     db: a place database built with the same model (checked by model id).
     k: matches per query.
+    lock: held around every database access, for a server whose other threads change the database;
+        the graph and the embedding, the slow part, run outside it.
     """
 
-    def __init__(self, embedder: Embedder, db: PlaceDB, k: int = 5) -> None:
+    def __init__(
+        self, embedder: Embedder, db: PlaceDB, k: int = 5, lock: threading.Lock | threading.RLock | None = None
+    ) -> None:
         if db.model_id != embedder.model_id:
             raise ValueError(
                 f"the place database was built with model {db.model_id}, but the model in use is "
@@ -80,6 +86,7 @@ class Recognizer:
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}")
         self.embedder, self.db, self.k = embedder, db, k
+        self._lock = lock if lock is not None else contextlib.nullcontext()
         cal = embedder.info.calibration
         self._calibration = (float(cal["a"]), float(cal["b"])) if cal else None
 
@@ -112,7 +119,8 @@ class Recognizer:
         t0 = time.perf_counter()
         e, g, timings = self.embed(frame)
         t1 = time.perf_counter()
-        matches = self.db.query(e, k or self.k)
+        with self._lock:
+            matches = self.db.query(e, k or self.k)
         t2 = time.perf_counter()
         timings = timings | {"query": 1e3 * (t2 - t1), "total": 1e3 * (t2 - t0)}
         scores = self.scores(np.array([m.similarity for m in matches]))
@@ -131,4 +139,5 @@ class Recognizer:
         the new entry id. The database is changed in memory only: save it to keep it."""
         e, _, _ = self.embed(frame)
         poses = None if frame.pose is None else frame.pose[None]
-        return int(self.db.add(e[None], [place], poses, [metadata or {}])[0])
+        with self._lock:
+            return int(self.db.add(e[None], [place], poses, [metadata or {}])[0])

@@ -63,7 +63,8 @@ class Service:
     def __init__(self, embedder: Embedder, db: DurableDB, config: ServeConfig | None = None) -> None:
         self.config = config or ServeConfig()
         self.embedder, self.ddb = embedder, db
-        self.recognizer = Recognizer(embedder, db.db, k=self.config.k)
+        # queries read the arrays that enroll/remove replace: the recogniser takes the journal's lock for them
+        self.recognizer = Recognizer(embedder, db.db, k=self.config.k, lock=db.lock)
         self._lock = threading.Lock()
         self._counts: collections.Counter[str] = collections.Counter()
         self._latency: dict[str, collections.deque[float]] = {
@@ -122,8 +123,7 @@ class Service:
         self._need_labels(req)
         if len(self.ddb.db) == 0:
             raise P.ProtocolError(P.NOT_FOUND, "the place database is empty: enroll frames first", req.id)
-        with self.ddb.lock:  # queries read the arrays that enroll/remove replace
-            r = self.recognizer.recognize(req.frame, req.k)
+        r = self.recognizer.recognize(req.frame, req.k)  # the database part under ddb.lock
         self._record(r.timings_ms)
         out = r.to_json()
         return {

@@ -288,3 +288,26 @@ def test_vpr_query_sends_a_dataset_and_vpr_serve_makes_keys(server, frames, tiny
     assert "no reply" in capsys.readouterr().err
     assert serve_main(["keys", "--out", str(tmp_path / "k"), "--name", "robot"]) == 0
     assert (tmp_path / "k" / "robot.key").is_file() and (tmp_path / "k" / "robot.key_secret").is_file()
+
+
+def test_vpr_query_sends_image_files(server, frames, tmp_path, capsys):
+    import cv2
+
+    from vpr.service.query_cli import main as query_main
+
+    f = frames[5]
+    with _client(server.endpoint) as c:
+        _send(c, f, "enroll", place=f.meta.place)
+    mm = np.where(np.isfinite(f.depth), np.round(f.depth * 1000.0), 0).astype(np.uint16)
+    cv2.imwrite(str(tmp_path / "rgb.png"), f.rgb[:, :, ::-1])
+    cv2.imwrite(str(tmp_path / "depth.png"), mm)
+    cv2.imwrite(str(tmp_path / "labels.png"), f.labels)
+    intr = ",".join(str(v) for v in f.intrinsics.as_tuple())
+    files = ["--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"), "--intrinsics", intr]
+    assert query_main(["--connect", server.endpoint, *files, "--labels", str(tmp_path / "labels.png")]) == 0
+    best = json.loads(capsys.readouterr().out)["matches"][0]
+    assert best["place"] == f.meta.place and best["similarity"] > 0.99  # millimetre depth: nearly the same graph
+    assert query_main(["--connect", server.endpoint, *files[:4], "--intrinsics", "1,2"]) == 2
+    assert "fx,fy,cx,cy" in capsys.readouterr().err
+    assert query_main(["--connect", server.endpoint, *files]) == 2  # no labels: the server says so
+    assert "no_labels" in capsys.readouterr().err
