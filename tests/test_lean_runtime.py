@@ -25,7 +25,8 @@ for pkg in (vpr.runtime, vpr.service):
         importlib.import_module(m.name)
         names.append(m.name)
 top = {m.split(".")[0] for m in set(sys.modules) - before}
-third = sorted(t for t in top if t not in sys.stdlib_module_names and not t.startswith("_"))
+# cython_runtime: a module object Cython's extension modules (pyzmq's) put in sys.modules, not a package
+third = sorted(t for t in top if t not in sys.stdlib_module_names and not t.startswith("_") and t != "cython_runtime")
 print(json.dumps({"modules": names, "third_party": third, "torch": "torch" in sys.modules}))
 """
 
