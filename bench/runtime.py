@@ -13,7 +13,8 @@ run so that the ratios compare like with like on a shared machine.
 
 Tables: (1) embed latency per backend, threads (1, 2) and batch (1, 32), with the torch / onnxruntime
 ratio; (2) fp32 vs int8: file size, batch-1 latency on one thread, embedding cosine to fp32 (min, mean);
-(3) the database: ``bench/placedb.py`` at 10k and 100k entries.
+(3) the database: ``bench/placedb.py`` at 10k and 100k entries. Both backends flush denormal floats
+to zero (``session.set_denormal_as_zero``, ``torch.set_flush_denormal``), as the runtime does.
 """
 
 from __future__ import annotations
@@ -78,6 +79,53 @@ def _checkpoint(path: Path) -> Path:
     return path
 
 
+_LEAN_SNIPPET = r"""
+import json, statistics, sys, time
+import numpy as np
+from vpr.runtime.embedder import Embedder
+path, repeats = sys.argv[1], int(sys.argv[2])
+emb = Embedder(path, threads=1)
+rng = np.random.default_rng(1)
+k, f = emb.kmax, len(emb.info.feature_names)
+xs = []
+for n in range(1, k + 1):
+    x = np.zeros((1, k, f), np.float32); m = np.zeros((1, k), np.float32); a = np.zeros((1, k, k), np.float32)
+    x[0, :n] = rng.uniform(-1, 1, (n, f)) * (rng.random((n, f)) < 0.5); m[0, :n] = 1
+    e = np.triu(rng.random((n, n)) < min(1.0, 3.0 / n), 1); e = e | e.T; a[0, :n, :n] = e
+    xs.append((x, m, a))
+for x in xs[:20]:
+    emb.embed_padded(*x)
+runs = []
+for _ in range(3):
+    t = []
+    for i in range(repeats):
+        x = xs[i % len(xs)]; t0 = time.perf_counter(); emb.embed_padded(*x); t.append(time.perf_counter() - t0)
+    runs.append(1e3 * statistics.median(t))
+print(json.dumps({"medians_ms": runs, "torch_loaded": "torch" in sys.modules}))
+"""
+
+
+def _lean_latency(model: Path, repeats: int) -> list[str]:
+    """Batch-1 latency as a robot board sees it: ``Embedder`` in a fresh process without torch."""
+    import json
+    import subprocess
+
+    out = subprocess.run(
+        [sys.executable, "-c", _LEAN_SNIPPET, str(model), str(max(repeats, 300))],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=600,
+    )
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["torch_loaded"] is False
+    shown = ", ".join(f"{v:.3f}" for v in r["medians_ms"])
+    return [
+        "Lean runtime alone (`Embedder.embed_padded`, a fresh process without torch, one thread, batch 1): "
+        f"medians of three rounds {shown} ms.",
+    ]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description="Runtime benchmark: ORT vs torch, fp32 vs int8, database vs faiss.")
     ap.add_argument("--checkpoint", type=Path, help="a vpr-train checkpoint (default: seeded default-size weights)")
@@ -96,6 +144,7 @@ def main() -> None:
     from vpr.export.exporter import ExportConfig, export_model, parity_graphs
     from vpr.models.evaluate import load_checkpoint
 
+    torch.set_flush_denormal(True)  # the same treatment of denormals as onnxruntime gets: a fair race
     lines = [
         f"Runtime benchmark ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"onnxruntime {ort.__version__}, torch {torch.__version__}); median of {args.repeats} calls.",
@@ -114,6 +163,7 @@ def main() -> None:
             o = ort.SessionOptions()
             o.intra_op_num_threads = threads
             o.inter_op_num_threads = 1
+            o.add_session_config_entry("session.set_denormal_as_zero", "1")  # as the runtime's Embedder does
             return ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"])
 
         def torch_fn(x: dict) -> None:
@@ -122,7 +172,7 @@ def main() -> None:
 
         lines += [
             f"Embedding latency, ms (hidden {net.config.hidden}, GRU {net.config.gru_size}, kmax {ck['kmax']}, "
-            f"{net.config.embedding_dim}-d)",
+            f"{net.config.embedding_dim}-d; weights: {args.checkpoint or 'seeded, untrained'})",
             "",
             "| threads | batch | onnxruntime fp32 | torch eager | torch / ORT |",
             "|---|---|---|---|---|",
@@ -155,6 +205,7 @@ def main() -> None:
             f"| fp32 | {fp32.bytes / 1e6:.2f} | {lf:.3f} | 1 / 1 |",
             f"| int8 | {int8.bytes / 1e6:.2f} | {lq:.3f} | {cos.min():.4f} / {cos.mean():.4f} |",
         ]
+        lines += ["", *_lean_latency(fp32.path, args.repeats)]
     sizes = [int(s) for s in args.db_sizes.split(",") if s.strip()]
     rows = db_bench.run(sizes, dim=256, queries=min(200, args.repeats), k=5, threads=1)
     faiss = "faiss-cpu installed" if db_bench._import_faiss() else "faiss-cpu not installed: its columns are left out"

@@ -106,6 +106,10 @@ class Embedder:
         opts.inter_op_num_threads = 1
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.log_severity_level = 3
+        # Denormal floats (GRU gates and exp() of very negative scores underflow into them) make x86
+        # arithmetic many times slower: flushing them to zero took batch-1 latency from 2.3 to 1.5 ms
+        # (bench/runtime.py). Values below 1.2e-38 are zero for any embedding purpose.
+        opts.add_session_config_entry("session.set_denormal_as_zero", "1")
         try:
             self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types for unreadable files
