@@ -4,8 +4,9 @@
     vpr-serve keys --out keys/ --name robot1        # a CURVE key pair (zmq.auth)
 
 A ROUTER front end (clients: REQ, or DEALER sending an empty delimiter frame first) feeds a pool of
-worker threads through an in-process DEALER (``zmq.proxy_steerable``); onnxruntime and OpenCV release
-the GIL, so one slow request does not hold up the others. Every request is validated
+worker threads through a load-balancing broker (an in-process ROUTER; a worker gets a request only when
+it has said it is idle); onnxruntime and OpenCV release the GIL, so one slow request does not hold up
+the others. Every request is validated
 (``vpr.service.protocol``); a bad one gets an error reply and the server goes on. Enrolments and removals
 go through ``vpr.service.journal.DurableDB``: journaled and fsynced before the reply, replayed on start,
 compacted into ``places.npz`` by ``save`` and on SIGTERM/SIGINT.
@@ -193,7 +194,6 @@ class Server:
             raise ValueError(f"workers must be >= 1, got {self.config.workers}")
         self.ctx = context or zmq.Context.instance()
         self._backend = f"inproc://vpr-workers-{uuid.uuid4().hex}"
-        self._control = f"inproc://vpr-control-{uuid.uuid4().hex}"
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._auth = None
@@ -224,22 +224,11 @@ class Server:
     def start(self) -> str:
         frontend = self._frontend()
         self.endpoint = frontend.getsockopt_string(zmq.LAST_ENDPOINT)
-        backend = self.ctx.socket(zmq.DEALER)
+        backend = self.ctx.socket(zmq.ROUTER)
         backend.setsockopt(zmq.LINGER, 0)
         backend.bind(self._backend)
-        control = self.ctx.socket(zmq.PAIR)
-        control.bind(self._control)
-
-        def proxy() -> None:
-            try:
-                zmq.proxy_steerable(frontend, backend, None, control)
-            except zmq.ContextTerminated:
-                pass
-            finally:
-                for s in (frontend, backend, control):
-                    s.close(linger=0)
-
-        self._threads = [threading.Thread(target=proxy, name="vpr-proxy", daemon=True)]
+        broker = threading.Thread(target=self._broker, args=(frontend, backend), name="vpr-broker", daemon=True)
+        self._threads = [broker]
         self._threads += [
             threading.Thread(target=self._worker, args=(i,), name=f"vpr-worker-{i}", daemon=True)
             for i in range(self.config.workers)
@@ -249,28 +238,49 @@ class Server:
         log.info("serving on %s with %d workers", self.endpoint, self.config.workers)
         return self.endpoint
 
-    def _worker(self, i: int) -> None:
-        sock = self.ctx.socket(zmq.REP)
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.connect(self._backend)
+    def _broker(self, frontend: zmq.Socket, backend: zmq.Socket) -> None:
+        """Load balancing: a request goes to a worker that is idle (it said so), never into the queue of
+        a busy one, so one slow request holds up nobody else. Clients are read only while a worker is
+        free; the rest wait in ZeroMQ's queues."""
+        idle: collections.deque[bytes] = collections.deque()
         poller = zmq.Poller()
-        poller.register(sock, zmq.POLLIN)
+        poller.register(backend, zmq.POLLIN)
+        poller.register(frontend, zmq.POLLIN)
         try:
             while not self._stop.is_set():
-                if not poller.poll(100):
+                events = dict(poller.poll(100))
+                if events.get(backend):
+                    # [worker, b"", b"READY"] or [worker, b"", n, *client envelope, reply]
+                    msg = backend.recv_multipart()
+                    idle.append(msg[0])
+                    if msg[2] != b"READY":
+                        frontend.send_multipart(msg[3:])
+                if idle and events.get(frontend):
+                    msg = frontend.recv_multipart()
+                    n = 2 if len(msg) > 1 and msg[1] == b"" else 1  # REQ (and DEALER + delimiter) or bare DEALER
+                    backend.send_multipart([idle.popleft(), b"", str(n).encode(), *msg])
+        finally:
+            frontend.close(linger=0)
+            backend.close(linger=0)
+
+    def _worker(self, i: int) -> None:
+        sock = self.ctx.socket(zmq.REQ)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(self._backend)
+        sock.send(b"READY")
+        try:
+            while not self._stop.is_set():
+                if not sock.poll(100):
                     continue
-                frames = sock.recv_multipart(copy=True)
-                sock.send(self.service.handle(frames, peer=f"worker{i}"))
+                msg = sock.recv_multipart(copy=True)  # [n, *client envelope (n frames), *request frames]
+                n = int(msg[0])
+                envelope, frames = msg[1 : 1 + n], msg[1 + n :]
+                sock.send_multipart([msg[0], *envelope, self.service.handle(frames, peer=f"worker{i}")])
         finally:
             sock.close(linger=0)
 
     def stop(self, save: bool = True) -> None:
         self._stop.set()
-        ctl = self.ctx.socket(zmq.PAIR)
-        ctl.setsockopt(zmq.LINGER, 0)
-        ctl.connect(self._control)
-        ctl.send(b"TERMINATE")
-        ctl.close()
         for t in self._threads:
             t.join(timeout=5)
         if self._auth is not None:

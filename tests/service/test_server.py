@@ -311,3 +311,27 @@ def test_vpr_query_sends_image_files(server, frames, tmp_path, capsys):
     assert "fx,fy,cx,cy" in capsys.readouterr().err
     assert query_main(["--connect", server.endpoint, *files]) == 2  # no labels: the server says so
     assert "no_labels" in capsys.readouterr().err
+
+
+def test_a_slow_request_does_not_hold_up_the_others(server, frames, monkeypatch):
+    release = threading.Event()
+    original = server.service._op_query
+
+    def slow_query(req, peer):
+        release.wait(10)  # a request that takes long (a huge frame, a slow disk)
+        return original(req, peer)
+
+    monkeypatch.setattr(server.service, "_op_query", slow_query)
+    with _client(server.endpoint) as c:
+        _send(c, frames[0], "enroll", place=frames[0].meta.place)
+    done: list[dict] = []
+    t = threading.Thread(target=lambda: done.append(_send(_client(server.endpoint), frames[0])))
+    t.start()
+    time.sleep(0.3)  # the query now occupies one of the two workers
+    t0 = time.monotonic()
+    with _client(server.endpoint) as c:
+        assert c.ping()["pong"] is True and c.info()["db_size"] == 1
+    assert time.monotonic() - t0 < 2.0 and not done  # answered by the other worker meanwhile
+    release.set()
+    t.join(timeout=30)
+    assert done and done[0]["matches"][0]["entry_id"] == 0
