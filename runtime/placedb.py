@@ -55,6 +55,10 @@ _NORM_TOLERANCE = {"float32": 1e-4, "float16": 1e-2}
 _MIN_CAPACITY = 16
 
 
+class UnknownEntryError(ValueError):
+    """Entry ids that are not in the database (``rows_of``, ``remove``)."""
+
+
 @dataclass(frozen=True)
 class Match:
     """One database hit.
@@ -182,7 +186,7 @@ class PlaceDB:
 
     def rows_of(self, entry_ids: Any) -> np.ndarray:
         """The current rows of ``entry_ids`` ([M] int64). Unknown ids raise ValueError naming them."""
-        ids = _as_int_array(entry_ids, "entry_ids").reshape(-1)
+        ids = as_int_array(entry_ids, "entry_ids").reshape(-1)
         live = self._ids[: self._n]
         rows = np.searchsorted(live, ids)
         found = rows < self._n
@@ -190,7 +194,7 @@ class PlaceDB:
         if not found.all():
             missing = ids[~found]
             shown = ", ".join(str(int(i)) for i in missing[:10]) + (" ..." if len(missing) > 10 else "")
-            raise ValueError(f"unknown entry ids ({len(missing)}): {shown}")
+            raise UnknownEntryError(f"unknown entry ids ({len(missing)}): {shown}")
         return rows.astype(np.int64)
 
     def entries(self, rows: Any) -> dict[str, Any]:
@@ -255,7 +259,7 @@ class PlaceDB:
         n = emb.shape[0]
         unit = _normalise(emb, "embeddings", "row").astype(self._dtype)
 
-        pl = _as_int_array(places, "places")
+        pl = as_int_array(places, "places")
         if single and pl.ndim == 0:
             pl = pl[None]
         if pl.shape != (n,):
@@ -291,7 +295,7 @@ class PlaceDB:
             drop = np.zeros(self._n, dtype=bool)
             drop[rows] = True
         else:
-            pl = _as_int_array(places, "places").reshape(-1)
+            pl = as_int_array(places, "places").reshape(-1)
             drop = np.isin(self._places[: self._n], pl)
         removed = int(drop.sum())
         if removed == 0:
@@ -396,7 +400,7 @@ class PlaceDB:
             if tmp is not None:
                 with contextlib.suppress(OSError):
                     os.unlink(tmp)
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
         self._path = path
         self._file_bytes = path.stat().st_size
         return path
@@ -501,7 +505,7 @@ class PlaceDB:
         return self._search32[: self._n]
 
     def _check_rows(self, rows: Any) -> np.ndarray:
-        r = _as_int_array(rows, "rows")
+        r = as_int_array(rows, "rows")
         if r.ndim != 1:
             raise ValueError(f"rows must be 1-D, got shape {r.shape}")
         if len(r) and (r.min() < 0 or r.max() >= self._n):
@@ -692,8 +696,9 @@ def _as_float_array(x: Any, what: str) -> np.ndarray:
     return a.astype(np.float64, copy=False)
 
 
-def _as_int_array(x: Any, what: str) -> np.ndarray:
-    """``x`` as an int64 array; refuses non-integer input with a ValueError."""
+def as_int_array(x: Any, what: str) -> np.ndarray:
+    """``x`` as an int64 array; refuses non-integer input with a ValueError (also used by the service's
+    journal)."""
     try:
         a = np.asarray(x)
     except (TypeError, ValueError) as exc:
@@ -742,8 +747,9 @@ def _umask() -> int:
     return 0o022
 
 
-def _fsync_dir(folder: Path) -> None:
-    """Make a rename in ``folder`` durable; best effort (Windows cannot open folders)."""
+def fsync_dir(folder: Path) -> None:
+    """Make a file creation or rename in ``folder`` durable; best effort (Windows cannot open folders). Also
+    used by the service's journal."""
     try:
         fd = os.open(folder, os.O_RDONLY)
     except OSError:

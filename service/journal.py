@@ -75,7 +75,7 @@ from typing import Any
 
 import numpy as np
 
-from vpr.runtime.placedb import PlaceDB
+from vpr.runtime.placedb import PlaceDB, as_int_array, fsync_dir
 
 try:
     import fcntl
@@ -120,7 +120,7 @@ class Journal:
             os.close(fd)
             raise
         if created:
-            _fsync_dir(self._path.parent)
+            fsync_dir(self._path.parent)
         self._fd: int | None = fd
         self._broken: str | None = None
 
@@ -215,7 +215,7 @@ class Journal:
                 with contextlib.suppress(OSError):
                     os.unlink(tmp)
                 raise
-            _fsync_dir(self._path.parent)
+            fsync_dir(self._path.parent)
             self._fd = fd
             self._size = len(data)
             os.close(old)
@@ -570,7 +570,7 @@ class DurableDB:
             if entry_ids is not None:
                 ids = self._db.entry_ids[np.unique(self._db.rows_of(entry_ids))]
             else:
-                ids = self._db.entry_ids[np.isin(self._db.places, _int_array(places, "places").reshape(-1))]
+                ids = self._db.entry_ids[np.isin(self._db.places, as_int_array(places, "places").reshape(-1))]
             ids = np.array(ids, dtype=np.int64)
             if len(ids) == 0 and key is None:
                 return 0
@@ -739,19 +739,6 @@ def _check_key(key: Any) -> str | None:
     return key
 
 
-def _int_array(x: Any, what: str) -> np.ndarray:
-    """``x`` as an int64 array; refuses non-integer input with a ValueError."""
-    try:
-        a = np.asarray(x)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{what} must be an integer array: {exc}") from None
-    if a.size == 0 and a.dtype.kind == "f":  # np.asarray([]) is float64
-        a = a.astype(np.int64)
-    if a.dtype.kind not in "iu":
-        raise ValueError(f"{what} must be integers, got dtype {a.dtype}")
-    return a.astype(np.int64)
-
-
 def _write_all(fd: int, data: bytes) -> None:
     view = memoryview(data)
     while view:
@@ -773,17 +760,3 @@ def _lock_file(fd: int, path: Path) -> None:
         raise ValueError(
             f"{path} is in use: another process (or another open Journal/DurableDB in this one) has it open"
         ) from None
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make a file creation or rename in ``folder`` durable; best effort (Windows cannot open folders)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
