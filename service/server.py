@@ -38,6 +38,7 @@ from zmq.auth.thread import ThreadAuthenticator
 from vpr.runtime import default_db_path, default_model_path
 from vpr.runtime.classes import class_table_json
 from vpr.runtime.embedder import Embedder
+from vpr.runtime.placedb import UnknownEntryError
 from vpr.runtime.recognizer import STAGES, Recognizer
 from vpr.service import protocol as P
 from vpr.service.journal import DurableDB
@@ -146,13 +147,10 @@ class Service:
 
     def _op_remove(self, req: P.Request, peer: str) -> dict:
         client = str(req.header.get("client") or peer)
-        if req.entry_ids is not None:
-            with self.ddb.lock:
-                unknown = sorted(set(req.entry_ids) - set(self.ddb.db.entry_ids.tolist()))
-            if unknown:
-                shown = ", ".join(map(str, unknown[:10])) + (" ..." if len(unknown) > 10 else "")
-                raise P.ProtocolError(P.NOT_FOUND, f"no entries with ids {shown}; nothing removed", req.id)
-        n = self.ddb.remove(entry_ids=req.entry_ids, places=req.places, request_key=f"{client}:{req.id!r}")
+        try:  # the request key is checked first, so a retried remove gets its first answer, not not_found
+            n = self.ddb.remove(entry_ids=req.entry_ids, places=req.places, request_key=f"{client}:{req.id!r}")
+        except UnknownEntryError as exc:
+            raise P.ProtocolError(P.NOT_FOUND, f"{exc}; nothing removed", req.id) from None
         return {"removed": n, "db_size": len(self.ddb.db)}
 
     def _op_save(self, req: P.Request, peer: str) -> dict:

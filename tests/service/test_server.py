@@ -99,6 +99,10 @@ def test_a_retried_enrolment_is_not_enrolled_twice(server, frames):
         first, again = c.send_frames(msg), c.send_frames(msg)
     assert first["ok"] and again["ok"] and again["entry_id"] == first["entry_id"] and again["duplicate"] is True
     assert len(server.service.ddb.db) == 1
+    with _client(server.endpoint, client_id="robot-7") as c:  # a retried remove gets its first answer
+        msg = P.encode_request("remove", 42, entry_ids=[first["entry_id"]], client="robot-7")
+        first_rm, again_rm = c.send_frames(msg), c.send_frames(msg)
+    assert first_rm["ok"] and again_rm["ok"] and again_rm["removed"] == first_rm["removed"] == 1
 
 
 def test_bad_requests_get_error_replies_and_the_server_goes_on(server, frames):
