@@ -79,11 +79,6 @@ class ModelInfo:
             ) from exc
 
 
-def read_model_info(path: str | Path) -> ModelInfo:
-    """The metadata of a model file, without building an inference session's worth of state."""
-    return Embedder(path).info
-
-
 class Embedder:
     """An ONNX model from ``vpr-export`` on onnxruntime's CPU provider.
 
@@ -189,14 +184,10 @@ class Embedder:
             if not isinstance(g, SceneGraph):
                 raise ValueError(f"graph {b} is a {type(g).__name__}, not a SceneGraph")
             cols = self.columns_for(g.config)
-            n = min(g.num_nodes, k)
-            feats[b, :n] = g.features[:n][:, cols]
-            mask[b, :n] = 1.0
-            e = g.edges
-            if len(e):
-                e = e[(e[:, 0] < k) & (e[:, 1] < k)]
-                adj[b, e[:, 0], e[:, 1]] = 1.0
-                adj[b, e[:, 1], e[:, 0]] = 1.0
+            padded = g.to_padded(k)  # the contract's truncation and adjacency, with all the graph's columns
+            feats[b] = padded.features[:, cols]
+            mask[b] = padded.mask
+            adj[b] = padded.adjacency
         return {"features": feats, "mask": mask, "adjacency": adj}
 
     def embed_padded(self, features: np.ndarray, mask: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
