@@ -49,15 +49,16 @@ ROWS = {
 }
 
 
-def _reusable(ckpt: Path, cfg: object, split_cfg: object) -> bool:
-    """A run already on disk with the same training and split configuration (runs are seeded and
-    reproducible, so it need not be trained again)."""
+def _reusable(ckpt: Path, cfg: object, split_cfg: object) -> dict | None:
+    """The checkpoint of a run already on disk with the same training and split configuration (runs are
+    seeded and reproducible, so it need not be trained again), or None."""
     if not ckpt.is_file():
-        return False
+        return None
     import torch
 
     saved = torch.load(ckpt, map_location="cpu", weights_only=False)
-    return saved.get("train_config") == asdict(cfg) and saved.get("split_config") == asdict(split_cfg)
+    same = saved.get("train_config") == asdict(cfg) and saved.get("split_config") == asdict(split_cfg)
+    return saved if same else None
 
 
 def _run(job: tuple[str, dict, int, str, str, int, int, str]) -> dict:
@@ -74,10 +75,11 @@ def _run(job: tuple[str, dict, int, str, str, int, int, str]) -> dict:
     run_dir = Path(out) / f"{name.replace(' ', '-')}-{setting}-s{seed}"
     t0 = time.perf_counter()
     ckpt = run_dir / "checkpoint.pt"
-    reused = _reusable(ckpt, cfg, split_cfg)
-    if not reused:
+    saved = _reusable(ckpt, cfg, split_cfg)
+    reused = saved is not None
+    if saved is None:
         ckpt = train(graphs, run_dir, cfg, split_cfg, progress=False)
-    saved = torch.load(ckpt, weights_only=False)
+        saved = torch.load(ckpt, weights_only=False)
     m = saved["metrics"]
     row = {
         "name": name,
