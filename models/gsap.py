@@ -13,13 +13,14 @@ Two weaknesses of the paper's design are fixed by options (defaults: both fixed)
 
 - ``order="paper"`` feeds the GRU the nodes in the order they are listed, so the output depends on
   that order. ``order="score"`` sorts the real nodes by their score before the GRU, largest first:
-  the pooling is then invariant to any permutation of the real nodes. The sort key is
-  ``log s_i = logsumexp_j alpha_ij`` (same order as ``s_i`` and as the bounded score, but it does not
-  saturate: ``s / (1 + s)`` rounds to 1.0 in float32 once ``s > 1.7e7``, which a trained model
-  reaches, and would then tie distinct nodes); ties go to a fixed random projection of the node's
-  features, then to the listing order (only nodes with equal features and scores get there, and those
-  give equal GRU inputs). The sort is a rank count over node pairs and a one-hot permutation matrix,
-  so torch and ONNX (Greater/Equal/ReduceSum/MatMul) order the nodes identically.
+  the pooling is then invariant to any permutation of the real nodes. The sort key is the raw
+  ``s_i`` (same order as the bounded score, but it does not saturate: ``s / (1 + s)`` rounds to 1.0
+  in float32 once ``s > 1.7e7``, which a trained model reaches, and would then tie distinct nodes);
+  ties go to a fixed random projection of the node's features, then to the listing order (only nodes
+  with equal features and scores get there, and those give equal GRU inputs). The lexicographic
+  order is two stable descending sorts (projection, then score): ``torch.sort(stable=True)`` in
+  PyTorch, and in the exported graph ONNX ``TopK``, whose specification breaks ties by the lower
+  index, which is the same stable order (``torch.sort(stable=True)`` itself does not export).
 - ``scores="raw"`` leaves ``s_i`` unbounded (1,300 was seen with random weights). ``scores="bounded"``
   uses ``s_i / (1 + s_i)`` in [0, 1): same order, GRU inputs bounded by the node features.
 
@@ -83,36 +84,38 @@ class GSAP(nn.Module):
         a = (x @ w_i).unsqueeze(2) + (x @ w_j).unsqueeze(1) + self.edge.bias
         return F.leaky_relu(a, self.negative_slope)
 
+    def raw_scores(self, x: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        """s_i of eq. (5), unbounded: [B, K]."""
+        return (adj * torch.exp(self._alpha(x))).sum(dim=2)
+
+    def bound(self, raw: torch.Tensor) -> torch.Tensor:
+        """The configured score from the raw ``s_i``: ``s / (1 + s)`` when bounded, else ``s``."""
+        return raw / (1.0 + raw) if self.scores == "bounded" else raw
+
     def node_scores(self, x: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
         """s_i of eq. (5) (or its bounded form): [B, K]."""
-        s = (adj * torch.exp(self._alpha(x))).sum(dim=2)
-        return s / (1.0 + s) if self.scores == "bounded" else s
+        return self.bound(self.raw_scores(x, adj))
 
     @torch.no_grad()
-    def sort_permutation(self, x: torch.Tensor, adj: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """One-hot matrix P [B, K, K] with ``P @ rows`` the rows in score order: real nodes with edges by
-        ``log s_i`` descending, ties by the projection ``x . tiebreak`` descending, then by position;
-        nodes without edges and padding (zero GRU inputs either way) after them."""
-        alpha = self._alpha(x)
-        fill = torch.full_like(alpha, -1e30)
-        lr = torch.where(adj > 0, alpha, fill)
-        top = lr.amax(dim=2, keepdim=True)
-        key = (top + torch.log(torch.exp(lr - top).sum(dim=2, keepdim=True))).squeeze(2)  # log s_i
-        key = torch.where(mask > 0, key, torch.full_like(key, -2e30))
+    def sort_order(self, x: torch.Tensor, raw: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Node indices [B, K] in score order: real nodes by raw ``s_i`` descending (nodes without
+        edges have 0), ties by the projection ``x . tiebreak`` descending, then by position;
+        padding after them. ``rows.gather(1, order)`` lists the rows in that order."""
+        key = torch.where(mask > 0, raw, torch.full_like(raw, -1.0))
         tb = x @ self.tiebreak
-        k = x.shape[1]
-        pos = torch.arange(k, device=x.device)
-        ki, kj = key.unsqueeze(2), key.unsqueeze(1)
-        ti, tj = tb.unsqueeze(2), tb.unsqueeze(1)
-        earlier = (pos.unsqueeze(0) < pos.unsqueeze(1)).unsqueeze(0)  # [1, i, j]: j listed before i
-        before = (kj > ki) | ((kj == ki) & ((tj > ti) | ((tj == ti) & earlier)))  # j goes before i
-        rank = before.to(x.dtype).sum(dim=2)  # [B, K]: how many nodes go before node i
-        return (rank.unsqueeze(1) == pos.to(x.dtype).view(1, k, 1)).to(x.dtype)  # P[b, r, i] = rank_i == r
+        if torch.onnx.is_in_onnx_export():  # ONNX TopK: ties to the lower index, i.e. a stable sort
+            first = torch.topk(tb, tb.shape[1], dim=1).indices
+            second = torch.topk(key.gather(1, first), tb.shape[1], dim=1).indices
+        else:
+            first = torch.sort(tb, dim=1, descending=True, stable=True).indices
+            second = torch.sort(key.gather(1, first), dim=1, descending=True, stable=True).indices
+        return first.gather(1, second)
 
     def forward(self, x: torch.Tensor, adj: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        s = self.node_scores(x, adj) * mask
-        xs = x * s.unsqueeze(-1)  # eq. (6); padding rows stay 0
+        raw = self.raw_scores(x, adj) * mask
+        xs = x * self.bound(raw).unsqueeze(-1)  # eq. (6); padding rows stay 0
         if self.order == "score":
-            xs = self.sort_permutation(x, adj, mask) @ xs  # exact: one 1.0 per row
+            order = self.sort_order(x, raw, mask)
+            xs = xs.gather(1, order.unsqueeze(-1).expand_as(xs))
         out, _ = self.gru(xs)  # eq. (8): every step's output kept
         return out.reshape(out.shape[0], -1)  # eq. (9)

@@ -34,17 +34,13 @@ class MaskedBatchNorm(nn.Module):
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         m = mask.unsqueeze(-1)
-        if self.training:
-            n = m.sum()
-            if n < 2:  # BatchNorm1d refuses one value per channel too; pass through unchanged stats
-                mean, var = self.running_mean, self.running_var
-            else:
-                mean = (x * m).sum(dim=(0, 1)) / n
-                var = (((x - mean) * m) ** 2).sum(dim=(0, 1)) / n
-                with torch.no_grad():
-                    self.running_mean.lerp_(mean, self.momentum)
-                    self.running_var.lerp_(var * n / (n - 1), self.momentum)
-        else:
-            mean, var = self.running_mean, self.running_var
-        y = (x - mean) / torch.sqrt(var + self.eps) * self.weight + self.bias
-        return y * m
+        if self.training and (n := m.sum()) >= 2:  # BatchNorm1d refuses one value per channel too
+            mean = (x * m).sum(dim=(0, 1)) / n
+            var = (((x - mean) * m) ** 2).sum(dim=(0, 1)) / n
+            with torch.no_grad():
+                self.running_mean.lerp_(mean, self.momentum)
+                self.running_var.lerp_(var * n / (n - 1), self.momentum)
+            return ((x - mean) / torch.sqrt(var + self.eps) * self.weight + self.bias) * m
+        # the running statistics as one scale and one shift, which the ONNX exporter folds to constants
+        scale = self.weight / torch.sqrt(self.running_var + self.eps)
+        return (x * scale + (self.bias - self.running_mean * scale)) * m

@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 
@@ -48,17 +49,56 @@ def test_score_order_stays_invariant_when_bounded_scores_saturate(make_batch, pe
         torch.testing.assert_close(pool(x, adj, b.mask), ref, rtol=1e-5, atol=1e-6)
 
 
-def test_sort_permutation_is_a_permutation_with_real_nodes_first(make_batch):
+def test_sort_order_is_a_permutation_with_real_nodes_first(make_batch):
     b = make_batch(6, [5, 11, 1], kmax=12, f=4)
     pool = GSAP(4, gru_size=3, kmax=12, order="score")
-    p = pool.sort_permutation(b.x, b.adj, b.mask)
-    eye = torch.eye(12).expand(3, -1, -1)
-    torch.testing.assert_close(p.sum(1), torch.ones(3, 12))
-    torch.testing.assert_close(p @ p.transpose(1, 2), eye)  # orthogonal one-hot: a permutation
-    # the sorted order puts nodes with edges first, by descending log-score
-    s = pool.node_scores(b.x, b.adj) * b.mask
-    sorted_s = (p @ s.unsqueeze(-1)).squeeze(-1)
-    assert (sorted_s[:, :-1] >= sorted_s[:, 1:] - 1e-6).all()
+    raw = pool.raw_scores(b.x, b.adj) * b.mask
+    order = pool.sort_order(b.x, raw, b.mask)
+    assert (order.sort(dim=1).values == torch.arange(12)).all()  # a permutation of every row
+    for i, n in enumerate(b.sizes):
+        assert set(order[i, :n].tolist()) == set(range(n))  # real nodes before padding
+    sorted_s = raw.gather(1, order)
+    assert (sorted_s[:, :-1] >= sorted_s[:, 1:]).all()  # descending raw score
+
+
+def test_sort_ties_go_to_the_projection_then_the_listing_order():
+    pool = GSAP(2, gru_size=3, kmax=5, order="score")
+    pool.tiebreak.copy_(torch.tensor([1.0, 0.0]))
+    x = torch.tensor([[[0.0, 1.0], [2.0, 0.0], [0.0, 3.0], [5.0, 5.0], [0.0, 0.0]]])
+    mask = torch.tensor([[1.0, 1.0, 1.0, 1.0, 0.0]])
+    raw = torch.tensor([[7.0, 7.0, 7.0, 9.0, 0.0]])  # nodes 0-2 tie on the score
+    # 3 by score; 1 by projection (2 > 0); 0 and 2 tie on both: listing order
+    assert pool.sort_order(x, raw, mask).tolist() == [[3, 1, 0, 2, 4]]
+
+
+def test_exported_sort_is_the_eager_sort_on_ties(make_batch, tmp_path):
+    """The ONNX graph sorts with TopK, PyTorch with a stable sort: the same order, ties included."""
+    ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    b = make_batch(8, [12, 16, 7, 3], kmax=16, f=5, p_edge=0.4)
+    x = b.x.clone()
+    x[0, 1] = x[0, 0]  # a duplicated node: equal score candidates and equal projections
+    x[1, :6] = x[1, 0]
+    torch.manual_seed(0)
+    pool = GSAP(5, gru_size=4, kmax=16, order="score").eval()
+
+    class Order(torch.nn.Module):
+        def forward(self, x, adj, mask):
+            raw = pool.raw_scores(x, adj).round() * mask  # rounded: many exact ties on the score
+            return pool.sort_order(x, raw, mask)
+
+    path = tmp_path / "order.onnx"
+    batch = torch.export.Dim("batch", min=1)
+    torch.onnx.export(
+        Order().eval(), (x, b.adj, b.mask), str(path), dynamo=True, dynamic_shapes=({0: batch}, {0: batch}, {0: batch})
+    )
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    names = [i.name for i in session.get_inputs()]
+    got = session.run(None, dict(zip(names, (x.numpy(), b.adj.numpy(), b.mask.numpy()), strict=True)))[0]
+    want = Order()(x, b.adj, b.mask).numpy()
+    raw = (pool.raw_scores(x, b.adj).round() * b.mask).detach()
+    assert len(torch.unique(raw[0])) < 10  # the test does exercise ties
+    np.testing.assert_array_equal(got, want)
 
 
 def test_paper_order_is_order_sensitive(make_batch, permute_nodes):
