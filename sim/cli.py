@@ -53,6 +53,11 @@ def _generate_parser() -> argparse.ArgumentParser:
         help=f"comma-separated seasons, cycled over the traversals (of {', '.join(SEASONS)})",
     )
     p.add_argument("--cameras", type=_names, default=None, help=f"comma-separated cameras (of {', '.join(CAMERAS)})")
+    p.add_argument(
+        "--no-labels",
+        action="store_true",
+        help="write no label images: an RGB-D-only dataset, as a robot records one (the runtime segments it)",
+    )
     p.add_argument("--workers", type=int, default=None, help="rendering processes (default: one per core)")
     p.add_argument(
         "--engine", choices=ENGINES, default="embree", help="ray engine: embree (fast), numpy (slow reference)"
@@ -73,7 +78,7 @@ def _contact_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:
-    overrides: dict[str, object] = {"seed": args.seed}
+    overrides: dict[str, object] = {"seed": args.seed, "labels": not args.no_labels}
     for key in ("conditions", "seasons", "cameras"):
         value = getattr(args, key)
         if value is not None:

@@ -148,6 +148,7 @@ class SimConfig:
     conditions: tuple[str, ...] = ("day", "night")
     seasons: tuple[str, ...] = ("summer", "autumn")  # one per traversal (cycled if shorter)
     cameras: tuple[str, ...] = ("forward", "left")
+    labels: bool = True  # write label images; False: an RGB-D-only dataset, as a robot records one
     camera: CameraConfig = field(default_factory=CameraConfig)
     depth: DepthSensor = field(default_factory=DepthSensor)
     world: WorldConfig = field(default_factory=WorldConfig)

@@ -56,6 +56,8 @@ def contact_sheet(dataset: Dataset | Path, out: Path, place: int | None = None) 
             cells[0].imshow(frame.rgb)
             if frame.labels is not None:
                 cells[1].imshow(colorize(frame.labels))
+            else:
+                cells[1].text(0.5, 0.5, "no labels", ha="center", va="center", transform=cells[1].transAxes, fontsize=7)
             finite = np.isfinite(frame.depth)
             far = float(np.percentile(frame.depth[finite], 99)) if finite.any() else 1.0
             cmap = plt.get_cmap("magma_r").with_extremes(bad="black")  # holes (no reading) in black

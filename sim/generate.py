@@ -183,7 +183,8 @@ def _render_job(job: _Job) -> list[dict[str, str]]:
     s_nom = frame_arclengths(config)
     fx, fy, cx, cy = config.camera.intrinsics()
     base = Path(job.out)
-    rel = {kind: f"{tr.name}/{cam}/{kind}" for kind in ("rgb", "depth", "labels")}
+    kinds = ("rgb", "depth", "labels") if config.labels else ("rgb", "depth")
+    rel = {kind: f"{tr.name}/{cam}/{kind}" for kind in kinds}
     for r in rel.values():
         (base / r).mkdir(parents=True, exist_ok=True)
     rows = []
@@ -194,7 +195,8 @@ def _render_job(job: _Job) -> list[dict[str, str]]:
         name = f"{i:06d}.png"
         _imwrite(base / rel["rgb"] / name, cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
         _imwrite(base / rel["depth"] / name, frame.depth_mm)
-        _imwrite(base / rel["labels"] / name, frame.labels)
+        if config.labels:
+            _imwrite(base / rel["labels"] / name, frame.labels)
         place = int(s_nom[i] // config.place_spacing)
         rows.append(
             {
@@ -216,7 +218,7 @@ def _render_job(job: _Job) -> list[dict[str, str]]:
                 "height": str(config.camera.height),
                 "rgb": f"{rel['rgb']}/{name}",
                 "depth": f"{rel['depth']}/{name}",
-                "labels": f"{rel['labels']}/{name}",
+                "labels": f"{rel['labels']}/{name}" if config.labels else "",
                 "pose": " ".join(f"{v:.6f}" for v in pose.reshape(-1)),
             }
         )

@@ -90,6 +90,11 @@ class Dataset(abc.ABC):
         """The camera names present, sorted."""
         return _distinct(r.meta.camera for r in self._records)
 
+    @property
+    def has_labels(self) -> bool:
+        """Whether every frame comes with a label image (else the runtime must segment them)."""
+        return all(r.labels is not None for r in self._records)
+
     def __len__(self) -> int:
         return len(self._records)
 
@@ -150,6 +155,15 @@ class Dataset(abc.ABC):
         ]
         out = copy.copy(self)
         out._records = tuple(keep)
+        return out
+
+    def every(self, step: int, offset: int = 0) -> Dataset:
+        """A dataset of the same kind holding every ``step``-th frame from ``offset`` (to sample a long
+        traversal evenly)."""
+        if step < 1 or not 0 <= offset < step:
+            raise ValueError(f"need step >= 1 and 0 <= offset < step, got step {step}, offset {offset}")
+        out = copy.copy(self)
+        out._records = self._records[offset::step]
         return out
 
 

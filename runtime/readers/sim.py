@@ -16,7 +16,8 @@ manifest is parsed strictly: a missing column, a row of the wrong length, a non-
 that is not exactly 16 numbers raises ``ValueError`` naming the file, the line and the column. Extra
 columns are ignored, so a later version may add some.
 
-Each frame: rgb BGR -> RGB; depth millimetres -> float32 metres with 0 -> NaN; labels as written;
+Each frame: rgb BGR -> RGB; depth millimetres -> float32 metres with 0 -> NaN; labels as written, or
+``None`` where the ``labels`` column is empty (an RGB-D-only dataset, ``vpr-sim --no-labels``);
 intrinsics and pose from the manifest; ``meta.extra == {"season": ...}``.
 """
 
@@ -87,11 +88,13 @@ class SimDataset(Dataset):
 
     def load(self, record: FrameRecord) -> Frame:
         size = record.size
-        assert size is not None and record.intrinsics is not None and record.labels is not None
+        assert size is not None and record.intrinsics is not None
         rgb = read_image(record.rgb, what="rgb", bit_depth=8, channels=(3,), size=size)
         raw_depth = read_image(record.depth, what="depth", bit_depth=16, channels=(1,), size=size)
-        labels = read_image(record.labels, what="labels", bit_depth=8, channels=(1,), size=size)
-        top = int(labels.max()) if labels.size else 0
+        labels = None
+        if record.labels is not None:
+            labels = read_image(record.labels, what="labels", bit_depth=8, channels=(1,), size=size)
+        top = int(labels.max()) if labels is not None and labels.size else 0
         if top >= NUM_CLASSES:
             raise ValueError(
                 f"labels image {record.labels} holds class id {top}, but our class ids are 0..{NUM_CLASSES - 1}"
@@ -180,7 +183,7 @@ def _parse_row(path: Path, line: int, root: Path, row: dict[str, str]) -> FrameR
         floats[name] = value
     texts = {name: row[name].strip() for name in _TEXT_COLUMNS}
     for name, text in texts.items():
-        if not text:
+        if not text and name != "labels":  # no labels: an RGB-D-only dataset
             raise ValueError(f"{where(name)}: empty")
     if ints["width"] <= 0 or ints["height"] <= 0:
         size = f"{ints['width']}x{ints['height']}"
@@ -207,7 +210,7 @@ def _parse_row(path: Path, line: int, root: Path, row: dict[str, str]) -> FrameR
         meta=meta,
         rgb=rgb,
         depth=root / texts["depth"],
-        labels=root / texts["labels"],
+        labels=root / texts["labels"] if texts["labels"] else None,
         pose=pose,
         intrinsics=intrinsics,
         size=(ints["width"], ints["height"]),

@@ -89,3 +89,18 @@ def test_contact_sheet_draws_a_place(tiny, tmp_path):
     assert img is not None and img.shape[0] > 200 and img.shape[1] > 600
     with pytest.raises(ValueError, match=r"places run 0\.\.3"):
         contact_sheet(tiny, tmp_path / "x.png", place=99)
+
+
+def test_an_rgbd_only_dataset_has_the_same_images_and_no_labels(tiny, tmp_path):
+    out = generate_dataset(
+        preset("tiny", seed=1, labels=False, cameras=("forward",)), tmp_path / "rgbd", workers=1, progress=False
+    )
+    assert not list(out.rglob("labels"))  # no label folders at all
+    ds, full = open_dataset(out), open_dataset(tiny).select(cameras={"forward"})
+    assert not ds.has_labels and full.has_labels and len(ds) == len(full)
+    a, b = ds[3], full[3]
+    assert a.labels is None and b.labels is not None
+    np.testing.assert_array_equal(a.rgb, b.rgb)  # the same rendering, only the label images left out
+    np.testing.assert_array_equal(np.isnan(a.depth), np.isnan(b.depth))
+    assert a.meta.place == b.meta.place
+    assert contact_sheet(out, tmp_path / "sheet.png").stat().st_size > 0

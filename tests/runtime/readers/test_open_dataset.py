@@ -58,3 +58,12 @@ def test_only_dataset_json_names_the_manifest(sim_dataset) -> None:
     (sim_dataset.root / "manifest.csv").unlink()
     with pytest.raises(FileNotFoundError, match=r"manifest\.csv"):
         open_dataset(sim_dataset.root)
+
+
+def test_every_samples_a_dataset_evenly(tiny_world):
+    ds = open_dataset(tiny_world)
+    sub = ds.every(3, offset=1)
+    assert [r.meta.index for r in sub.records] == [r.meta.index for r in ds.records[1::3]]
+    assert type(sub) is type(ds) and sub[0].meta == ds[1].meta
+    with pytest.raises(ValueError, match="step >= 1"):
+        ds.every(0)
