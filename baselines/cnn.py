@@ -1,0 +1,615 @@
+"""CNN baselines trained from scratch on our frames: ``AMOSNetLike`` and ``NetVLADLike`` (torch).
+
+No pretrained ImageNet weights can be downloaded on the machine these run on, so both networks start
+from random weights (seeded) and learn from the training frames alone. Both share one small backbone
+design (separate weights): five conv layers, "conv1" to "conv5" as in CaffeNet/AlexNet, each with
+BatchNorm and ReLU:
+
+    conv1 5x5/2 (32) -> max-pool 2 -> conv2 3x3 (64) -> max-pool 2 -> conv3 3x3 (96)
+    -> conv4 3x3 (128) -> conv5 3x3 (128)                      at 128x96 input: conv5 is 16x12
+
+Frames are resized (``cv2.INTER_AREA``) to ``width x height`` (default 128x96: one training epoch of
+750 frames takes about 5-10 s on 2 cores) and mapped to ``(rgb / 255 - 0.45) / 0.25``
+(``input_norm="fixed"``, a fixed mean and deviation as the original networks use) or standardised per
+image and channel (``"image"``). Augmentation (``augment=True``, training only, the same for both):
+contrast about the image mean in [0.7, 1.3], brightness gain in [0.6, 1.4], per-channel gain in
+[0.9, 1.1], gamma in [0.7, 1.5], and a translation of up to ``shift`` pixels (edge pixels repeated):
+generic photometric jitter, not modelled on any test condition, and no mirroring (a mirrored street is
+another place). Adam (learning rate ``lr``, L2 weight decay ``weight_decay``) for ``epochs`` epochs;
+with validation frames given, the epoch with the lowest validation loss is kept (the later one on a
+tie), else the last.
+
+- ``AMOSNetLike``: after AMOSNet (Chen et al., "Deep Learning Features at Scale for Visual Place
+  Recognition", ICRA 2017), a CNN trained to classify places (there: 2,543 places of SPED), whose
+  convolutional features are the place descriptor. Here: conv5 -> adaptive max-pool 3x4 -> two fully
+  connected layers (512, then one output per training place), cross-entropy on the training frames'
+  place ids. Descriptor: conv5 max-pooled over a ``grid x grid`` spatial grid, flattened, L2-normalised
+  (``128 * grid^2`` floats; 512 with the default 2x2).
+- ``NetVLADLike``: after NetVLAD (Arandjelovic et al., "NetVLAD: CNN architecture for weakly supervised
+  place recognition", CVPR 2016). conv5's local descriptors (L2-normalised per location) go through a
+  NetVLAD layer: soft assignment ``a_k(x) = softmax_k(w_k . x + b_k)`` to ``clusters`` centres ``c_k``,
+  residuals ``V_k = sum_x a_k(x) (x - c_k)``, intra-normalisation (each ``V_k`` to unit L2), then L2 of
+  the whole ``clusters * 128`` vector (2,048 floats with 16 clusters). The centres are initialised by
+  k-means on conv5 descriptors of training frames, with the paper's parametrisation of the assignment,
+  ``w_k = 2 alpha c_k`` and ``b_k = -alpha |c_k|^2``, and ``alpha`` set so that the nearest centre gets
+  on average 100 times the weight of the second (after the rule of the public PyTorch port). Loss: the
+  paper's weakly supervised triplet ranking loss ``sum_j max(0, min_i d^2(q, p_i) + m - d^2(q, n_j))``
+  with the place ids as the supervision: in each batch of ``places_per_batch`` places x
+  ``frames_per_place`` frames, every frame is a query ``q``, its best positive the nearest frame of its
+  place, and the ``hard_negatives`` negatives of other places with the largest loss terms are summed
+  (the paper uses 10 hard negatives per query), margin ``m`` on squared distances of unit descriptors
+  (the paper: 0.1). The paper reduces its 32k-d descriptor by PCA whitening to 4,096; ours is small
+  enough to keep whole.
+
+Checkpoints (``save`` / ``load``) hold the config, the weights, the training places and the history.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import ClassVar, TypeVar
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+from tqdm import tqdm
+
+from vpr.baselines.base import CosineIndex, as_frames, check_training_set, cosine_similarity, rgb_of
+from vpr.runtime.frame import Frame
+
+CNN_FORMAT = "graphvpr-baseline-cnn"
+CNN_FORMAT_VERSION = 1
+BACKBONE_WIDTHS = (32, 64, 96, 128, 128)
+_MEAN, _STD = 0.45, 0.25
+INPUT_NORMS = ("image", "fixed")
+
+
+@dataclass(frozen=True)
+class CNNConfig:
+    """What both CNN baselines share."""
+
+    width: int = 128
+    height: int = 96
+    epochs: int = 30
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    input_norm: str = "fixed"  # one of INPUT_NORMS (see ``normalise``)
+    augment: bool = True
+    shift: int = 8  # pixels of random translation (augmentation)
+    threads: int = 2  # torch threads while training
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.width < 32 or self.height < 32:
+            raise ValueError(f"the input must be at least 32x32 pixels, got {self.width}x{self.height}")
+        if self.epochs < 1 or self.threads < 1:
+            raise ValueError(f"epochs and threads must be >= 1, got {self.epochs} and {self.threads}")
+        if self.lr <= 0 or self.weight_decay < 0 or self.shift < 0:
+            raise ValueError("lr must be > 0, weight_decay and shift >= 0")
+        if self.input_norm not in INPUT_NORMS:
+            raise ValueError(f"unknown input_norm {self.input_norm!r}; valid: {', '.join(INPUT_NORMS)}")
+
+
+@dataclass(frozen=True)
+class AMOSNetConfig(CNNConfig):
+    batch_size: int = 32
+    grid: int = 2  # descriptor: conv5 max-pooled over grid x grid cells
+    hidden: int = 512  # first fully connected layer of the classifier
+    dropout: float = 0.5
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.batch_size < 2 or self.grid < 1 or self.hidden < 1 or not 0 <= self.dropout < 1:
+            raise ValueError("batch_size must be >= 2, grid and hidden >= 1, dropout in [0, 1)")
+
+
+@dataclass(frozen=True)
+class NetVLADConfig(CNNConfig):
+    clusters: int = 16
+    margin: float = 0.1
+    places_per_batch: int = 16
+    frames_per_place: int = 4
+    hard_negatives: int = 10
+    init_descriptors: int = 20000  # conv5 descriptors sampled for the k-means initialisation
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.clusters < 1 or self.places_per_batch < 2 or self.frames_per_place < 2 or self.hard_negatives < 1:
+            raise ValueError("clusters and hard_negatives must be >= 1, places_per_batch and frames_per_place >= 2")
+        if self.margin <= 0 or self.init_descriptors < self.clusters:
+            raise ValueError("margin must be > 0 and init_descriptors >= clusters")
+
+
+# ------------------------------------------------------------------------------------------ layers
+
+
+def backbone(widths: tuple[int, ...] = BACKBONE_WIDTHS) -> nn.Sequential:
+    """conv1..conv5 (module docstring); output stride 8."""
+    if len(widths) != 5:
+        raise ValueError(f"the backbone has five conv layers, got {len(widths)} widths")
+
+    def block(cin: int, cout: int, k: int, stride: int = 1) -> list[nn.Module]:
+        return [nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
+
+    w = widths
+    return nn.Sequential(
+        *block(3, w[0], 5, 2),
+        nn.MaxPool2d(2),
+        *block(w[0], w[1], 3),
+        nn.MaxPool2d(2),
+        *block(w[1], w[2], 3),
+        *block(w[2], w[3], 3),
+        *block(w[3], w[4], 3),
+    )
+
+
+class NetVLAD(nn.Module):
+    """The NetVLAD layer (Arandjelovic et al. 2016): ``(B, D, H, W)`` local descriptors to ``(B, K*D)``
+    intra-normalised, L2-normalised VLAD vectors."""
+
+    def __init__(self, clusters: int, dim: int, alpha: float = 100.0) -> None:
+        super().__init__()
+        self.clusters, self.dim = clusters, dim
+        self.centres = nn.Parameter(torch.randn(clusters, dim) * 0.1)
+        self.assign = nn.Conv2d(dim, clusters, 1, bias=True)
+        self.init_from_centres(self.centres.detach(), alpha)
+
+    @torch.no_grad()
+    def init_from_centres(self, centres: torch.Tensor, alpha: float) -> None:
+        """Centres ``c_k`` with ``w_k = 2 alpha c_k`` and ``b_k = -alpha |c_k|^2``: the assignment is then
+        ``softmax_k(-alpha |x - c_k|^2)``."""
+        self.centres.copy_(centres)
+        self.assign.weight.copy_((2.0 * alpha * centres)[:, :, None, None])
+        self.assign.bias.copy_(-alpha * centres.pow(2).sum(1))
+
+    def soft_assignment(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, K, H*W)`` assignment weights of each location to each centre (sum 1 over K)."""
+        return F.softmax(self.assign(x).flatten(2), dim=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a = self.soft_assignment(x)  # (B, K, N)
+        flat = x.flatten(2)  # (B, D, N)
+        v = torch.bmm(a, flat.transpose(1, 2)) - a.sum(2, keepdim=True) * self.centres[None]  # (B, K, D)
+        v = F.normalize(v, dim=2)  # intra-normalisation
+        return F.normalize(v.flatten(1), dim=1)
+
+
+class AMOSNetModel(nn.Module):
+    def __init__(self, num_classes: int, cfg: AMOSNetConfig) -> None:
+        super().__init__()
+        self.features = backbone()
+        self.grid = cfg.grid
+        c = BACKBONE_WIDTHS[-1]
+        self.classifier = nn.Sequential(
+            nn.AdaptiveMaxPool2d((3, 4)),
+            nn.Flatten(),
+            nn.Dropout(cfg.dropout),
+            nn.Linear(c * 12, cfg.hidden),
+            nn.ReLU(inplace=True),
+            nn.Dropout(cfg.dropout),
+            nn.Linear(cfg.hidden, num_classes),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Class logits."""
+        return self.classifier(self.features(x))
+
+    def descriptor(self, x: torch.Tensor) -> torch.Tensor:
+        """conv5 max-pooled over a grid x grid spatial grid, L2-normalised."""
+        return F.normalize(F.adaptive_max_pool2d(self.features(x), self.grid).flatten(1), dim=1)
+
+
+class NetVLADModel(nn.Module):
+    def __init__(self, cfg: NetVLADConfig) -> None:
+        super().__init__()
+        self.features = backbone()
+        self.vlad = NetVLAD(cfg.clusters, BACKBONE_WIDTHS[-1])
+
+    def local(self, x: torch.Tensor) -> torch.Tensor:
+        """conv5 local descriptors, L2-normalised at each location."""
+        return F.normalize(self.features(x), dim=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.vlad(self.local(x))
+
+    descriptor = forward
+
+
+# ------------------------------------------------------------------------------------------ data
+
+
+def preprocess(
+    frames: Sequence[Frame], width: int, height: int, progress: bool = False, what: str = ""
+) -> torch.Tensor:
+    """``(N, 3, height, width)`` uint8 tensor of the frames' RGB, resized with ``cv2.INTER_AREA``."""
+    out = np.empty((len(frames), 3, height, width), np.uint8)
+    for i, f in enumerate(tqdm(frames, desc=what or "loading", unit="frame", disable=not progress)):
+        rgb = rgb_of(f)
+        if rgb.shape[:2] != (height, width):
+            rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+        out[i] = rgb.transpose(2, 0, 1)
+    return torch.from_numpy(out)
+
+
+def normalise(images: torch.Tensor, mode: str = "fixed") -> torch.Tensor:
+    """The networks' float input of images (uint8, or float in [0, 1]): ``"image"`` standardises each
+    image's channels to zero mean and unit deviation, ``"fixed"`` maps ``v`` to ``(v - 0.45) / 0.25``."""
+    x = images.float() / 255.0 if images.dtype == torch.uint8 else images
+    if mode == "fixed":
+        return (x - _MEAN) / _STD
+    if mode == "image":
+        mean = x.mean(dim=(2, 3), keepdim=True)
+        return (x - mean) / x.std(dim=(2, 3), keepdim=True).clamp_min(1e-3)
+    raise ValueError(f"unknown input normalisation {mode!r}; valid: {', '.join(INPUT_NORMS)}")
+
+
+def augment(images: torch.Tensor, shift: int, gen: torch.Generator) -> torch.Tensor:
+    """Photometric jitter and a random translation of a uint8 batch (module docstring): floats in
+    [0, 1], for ``normalise``."""
+    x = images.float() / 255.0
+    b = len(x)
+
+    def uniform(lo: float, hi: float, *shape: int) -> torch.Tensor:
+        return lo + (hi - lo) * torch.rand(b, *shape, generator=gen)
+
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - mean) * uniform(0.7, 1.3, 1, 1, 1) + mean
+    x = x * uniform(0.6, 1.4, 1, 1, 1) * uniform(0.9, 1.1, 3, 1, 1)
+    x = x.clamp(0.0, 1.0) ** uniform(0.7, 1.5, 1, 1, 1)
+    if shift > 0:
+        h, w = x.shape[2:]
+        padded = F.pad(x, (shift, shift, shift, shift), mode="replicate")
+        offs = torch.randint(0, 2 * shift + 1, (b, 2), generator=gen).tolist()
+        x = torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(offs)])
+    return x
+
+
+def place_batches(places: np.ndarray, per_batch: int, per_place: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """One epoch of P x K batches: ``per_batch`` places (with at least two frames) with ``per_place``
+    frames each (without replacement where the place has enough); about one visit per training frame."""
+    groups = {int(p): np.flatnonzero(places == p) for p in np.unique(places)}
+    usable = [p for p, idx in groups.items() if len(idx) >= 2]
+    if len(usable) < 2:
+        raise ValueError("the ranking loss needs at least two places with two or more training frames each")
+    p_batch = min(per_batch, len(usable))
+    n_batches = max(1, math.ceil(len(places) / (p_batch * per_place)))
+    out = []
+    for _ in range(n_batches):
+        chosen = rng.choice(usable, p_batch, replace=False)
+        idx = [rng.choice(groups[int(p)], per_place, replace=len(groups[int(p)]) < per_place) for p in chosen]
+        out.append(np.concatenate(idx))
+    return out
+
+
+def ranking_loss(
+    d2: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor, margin: float, hard: int
+) -> torch.Tensor:
+    """NetVLAD's triplet ranking loss of anchors ``[A]`` against candidates ``[M]``: squared distances
+    ``d2 [A, M]``, masks of each anchor's positives and negatives; per anchor the sum of the ``hard``
+    largest ``max(0, min_pos d2 + margin - d2_neg)``, averaged over anchors with both. 0 if none has."""
+    big = torch.finfo(d2.dtype).max
+    best_pos = torch.where(positive, d2, torch.full_like(d2, big)).min(1).values  # [A]
+    terms = torch.where(negative, F.relu(best_pos[:, None] + margin - d2), torch.zeros_like(d2))
+    valid = positive.any(1) & negative.any(1)
+    if not valid.any():
+        return d2.sum() * 0.0
+    k = min(hard, d2.shape[1])
+    return terms[valid].topk(k, dim=1).values.sum(1).mean()
+
+
+def squared_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``|a_i - b_j|^2`` of unit rows: ``2 - 2 a_i . b_j`` (clamped at 0)."""
+    return (2.0 - 2.0 * a @ b.T).clamp_min(0.0)
+
+
+@torch.no_grad()
+def kmeans(x: torch.Tensor, k: int, gen: torch.Generator, iterations: int = 25) -> torch.Tensor:
+    """Lloyd's k-means of rows ``x`` seeded by ``k`` distinct random rows; an emptied cluster keeps its
+    centre."""
+    centres = x[torch.randperm(len(x), generator=gen)[:k]].clone()
+    for _ in range(iterations):
+        assign = torch.cdist(x, centres).argmin(1)
+        for j in range(k):
+            members = x[assign == j]
+            if len(members):
+                centres[j] = members.mean(0)
+    return centres
+
+
+# ------------------------------------------------------------------------------------------ methods
+
+T = TypeVar("T", bound="_CNNDescriptor")
+
+
+class _CNNDescriptor:
+    """The shared part: fitting loop, description, checkpoints."""
+
+    name: ClassVar[str]
+    metric = "cosine"
+    config_class: ClassVar[type[CNNConfig]]
+
+    def __init__(self, config: CNNConfig | None = None) -> None:
+        config = config or self.config_class()
+        if not isinstance(config, self.config_class):
+            raise ValueError(f"{type(self).__name__} takes a {self.config_class.__name__}, got {type(config).__name__}")
+        self.config = config
+        self.net: nn.Module | None = None
+        self.classes: list[int] = []  # training place ids (AMOSNet: the class of each output)
+        self.history: list[dict] = []
+        self.train_info: dict = {}
+
+    # -- what each method defines
+    def _make_net(self, places: np.ndarray) -> nn.Module:
+        raise NotImplementedError
+
+    def _prepare(self, net: nn.Module, images: torch.Tensor, places: np.ndarray, gen: torch.Generator) -> None:
+        """Anything to do before the first step (NetVLAD: the centre initialisation)."""
+
+    def _batches(self, places: np.ndarray, rng: np.random.Generator) -> list[np.ndarray]:
+        raise NotImplementedError
+
+    def _loss(self, net: nn.Module, x: torch.Tensor, places: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _val_loss(self, net: nn.Module, train: tuple[torch.Tensor, np.ndarray], val: tuple[torch.Tensor, np.ndarray]):
+        raise NotImplementedError
+
+    # -- the common part
+    @property
+    def dim(self) -> int:
+        """Length of the descriptor."""
+        raise NotImplementedError
+
+    def _net_or_raise(self) -> nn.Module:
+        if self.net is None:
+            raise ValueError(
+                f"{self.name} is not trained: call fit(frames, places) or {type(self).__name__}.load(path)"
+            )
+        return self.net
+
+    def fit(
+        self: T,
+        frames: Sequence[Frame],
+        places: Sequence[int],
+        val_frames: Sequence[Frame] | None = None,
+        val_places: Sequence[int] | None = None,
+        progress: bool = False,
+    ) -> T:
+        """Train from scratch on ``frames``; with validation frames, keep the epoch of lowest validation
+        loss. Uses ``config.threads`` torch threads (restored afterwards)."""
+        frames = as_frames(frames)
+        p = check_training_set(frames, places)
+        has_val = val_frames is not None and len(val_frames) > 0
+        if has_val and val_places is None:
+            raise ValueError("val_frames need val_places")
+        vp = check_training_set(val_frames, val_places) if has_val else None
+        val: tuple[torch.Tensor, np.ndarray] | None = None
+        c = self.config
+        threads = torch.get_num_threads()
+        torch.set_num_threads(c.threads)
+        try:
+            t0 = time.perf_counter()
+            torch.manual_seed(c.seed)
+            gen = torch.Generator().manual_seed(c.seed)
+            rng = np.random.default_rng(c.seed)
+            images = preprocess(frames, c.width, c.height, progress, f"{self.name}: frames")
+            if has_val:
+                assert val_frames is not None and vp is not None
+                val = (preprocess(val_frames, c.width, c.height, progress, f"{self.name}: val frames"), vp)
+            self.classes = sorted(set(p.tolist()))
+            self.train_info = {}
+            net = self._make_net(p)
+            self._prepare(net, images, p, gen)
+            opt = torch.optim.Adam(net.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+            epochs = [self._batches(p, rng) for _ in range(c.epochs)]
+            bar = tqdm(total=sum(map(len, epochs)), desc=f"{self.name}: training", unit="step", disable=not progress)
+            best: tuple[float, int, dict] | None = None
+            self.history = []
+            for epoch, batches in enumerate(epochs, 1):
+                net.train()
+                losses = []
+                for idx in batches:
+                    x = normalise(augment(images[idx], c.shift, gen) if c.augment else images[idx], c.input_norm)
+                    loss = self._loss(net, x, torch.from_numpy(p[idx]))
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+                    losses.append(float(loss.detach()))
+                    bar.update(1)
+                row = {"epoch": epoch, "train_loss": float(np.mean(losses))}
+                if val is not None:
+                    net.eval()
+                    v = row["val_loss"] = float(self._val_loss(net, (images, p), val))
+                    # a tie goes to the later epoch; an undefined loss (no usable validation frame) selects nothing
+                    if math.isfinite(v) and (best is None or v <= best[0]):
+                        best = (v, epoch, {k: t.clone() for k, t in net.state_dict().items()})
+                self.history.append(row)
+                bar.set_postfix({k: f"{v:.3f}" for k, v in row.items() if k != "epoch"})
+            bar.close()
+            if best is not None:
+                net.load_state_dict(best[2])
+            self.net = net.eval()
+            self.train_info |= {
+                "frames": len(frames),
+                "val_frames": 0 if val is None else len(val[1]),
+                "places": len(self.classes),
+                "epochs": c.epochs,
+                "best_epoch": c.epochs if best is None else best[1],
+                "seconds": time.perf_counter() - t0,
+            }
+        finally:
+            torch.set_num_threads(threads)
+        return self
+
+    @torch.inference_mode()
+    def _describe_images(self, images: torch.Tensor, batch_size: int = 64) -> np.ndarray:
+        net = self._net_or_raise().eval()
+        out = [
+            net.descriptor(normalise(images[s : s + batch_size], self.config.input_norm))
+            for s in range(0, len(images), batch_size)
+        ]
+        return torch.cat(out).numpy().astype(np.float32) if out else np.zeros((0, self.dim), np.float32)
+
+    def describe(self, frames: Sequence[Frame]) -> np.ndarray:
+        """``[N, D]`` float32 unit descriptors (on the current torch thread count)."""
+        frames = as_frames(frames)
+        return self._describe_images(preprocess(frames, self.config.width, self.config.height))
+
+    def similarity(self, query: np.ndarray, db: np.ndarray) -> np.ndarray:
+        return cosine_similarity(query, db)
+
+    def index(self, db: np.ndarray) -> CosineIndex:
+        return CosineIndex(db)
+
+    def descriptor_bytes(self, descriptors: np.ndarray) -> float:
+        """Dense float32: 4 bytes per dimension."""
+        return float(4 * descriptors.shape[1])
+
+    def save(self, path: str | Path) -> Path:
+        net = self._net_or_raise()
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(
+            {
+                "format": CNN_FORMAT,
+                "format_version": CNN_FORMAT_VERSION,
+                "kind": self.name,
+                "config": asdict(self.config),
+                "state_dict": net.state_dict(),
+                "classes": self.classes,
+                "history": self.history,
+                "train_info": self.train_info,
+            },
+            path,
+        )
+        return path
+
+    @classmethod
+    def load(cls: type[T], path: str | Path) -> T:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{cls.name} checkpoint not found: {path}")
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises several types for a file that is not a checkpoint
+            raise ValueError(f"{path} is not a readable torch checkpoint: {exc}") from exc
+        if not isinstance(ckpt, dict) or ckpt.get("format") != CNN_FORMAT:
+            raise ValueError(f"{path} is not a CNN baseline checkpoint (format {CNN_FORMAT!r})")
+        if ckpt.get("format_version") != CNN_FORMAT_VERSION:
+            raise ValueError(f"{path} has format version {ckpt.get('format_version')!r}, expected {CNN_FORMAT_VERSION}")
+        if ckpt.get("kind") != cls.name:
+            raise ValueError(f"{path} holds a {ckpt.get('kind')!r} model, not {cls.name!r}")
+        out = cls(cls.config_class(**ckpt["config"]))
+        out.classes = list(ckpt["classes"])
+        net = out._make_net(np.asarray(out.classes, np.int64))
+        net.load_state_dict(ckpt["state_dict"])
+        out.net = net.eval()
+        out.history = list(ckpt["history"])
+        out.train_info = dict(ckpt["train_info"])
+        return out
+
+
+class AMOSNetLike(_CNNDescriptor):
+    """Place classification CNN; descriptor: grid-pooled conv5 (module docstring)."""
+
+    name = "amosnet"
+    config_class = AMOSNetConfig
+    config: AMOSNetConfig
+
+    @property
+    def dim(self) -> int:
+        return BACKBONE_WIDTHS[-1] * self.config.grid**2
+
+    def _make_net(self, places: np.ndarray) -> nn.Module:
+        return AMOSNetModel(len(self.classes), self.config)
+
+    def _targets(self, places: torch.Tensor) -> torch.Tensor:
+        lookup = {p: i for i, p in enumerate(self.classes)}
+        return torch.tensor([lookup.get(int(p), -100) for p in places], dtype=torch.long)
+
+    def _batches(self, places: np.ndarray, rng: np.random.Generator) -> list[np.ndarray]:
+        perm = rng.permutation(len(places))
+        b = self.config.batch_size
+        # drop a last batch of one frame: BatchNorm cannot train on it
+        return [perm[s : s + b] for s in range(0, len(perm), b) if len(perm[s : s + b]) > 1] or [perm]
+
+    def _loss(self, net: nn.Module, x: torch.Tensor, places: torch.Tensor) -> torch.Tensor:
+        return F.cross_entropy(net(x), self._targets(places))
+
+    @torch.inference_mode()
+    def _val_loss(self, net, train, val) -> float:
+        images, places = val
+        t = self._targets(torch.from_numpy(places))
+        keep = t >= 0
+        if not keep.any():
+            return float("nan")
+        logits = torch.cat(
+            [net(normalise(images[s : s + 64], self.config.input_norm)) for s in range(0, len(images), 64)]
+        )
+        return float(F.cross_entropy(logits[keep], t[keep]))
+
+
+class NetVLADLike(_CNNDescriptor):
+    """CNN + NetVLAD layer trained with the triplet ranking loss (module docstring)."""
+
+    name = "netvlad"
+    config_class = NetVLADConfig
+    config: NetVLADConfig
+
+    @property
+    def dim(self) -> int:
+        return BACKBONE_WIDTHS[-1] * self.config.clusters
+
+    def _make_net(self, places: np.ndarray) -> nn.Module:
+        return NetVLADModel(self.config)
+
+    @torch.no_grad()
+    def _prepare(self, net: nn.Module, images: torch.Tensor, places: np.ndarray, gen: torch.Generator) -> None:
+        c = self.config
+        assert isinstance(net, NetVLADModel)
+        net.eval()
+        pick = torch.randperm(len(images), generator=gen)[: min(len(images), 64)]
+        local = net.local(normalise(images[pick], c.input_norm))  # (n, D, H, W)
+        x = local.permute(0, 2, 3, 1).reshape(-1, local.shape[1])
+        x = x[torch.randperm(len(x), generator=gen)[: c.init_descriptors]]
+        centres = kmeans(x, c.clusters, gen)
+        d2 = torch.cdist(x, centres).pow(2).sort(1).values
+        gap = float((d2[:, 1] - d2[:, 0]).mean()) if c.clusters > 1 else 0.0
+        alpha = -math.log(0.01) / gap if gap > 0 else 100.0
+        net.vlad.init_from_centres(centres, alpha)
+        self.train_info["alpha"] = alpha
+
+    def _batches(self, places: np.ndarray, rng: np.random.Generator) -> list[np.ndarray]:
+        return place_batches(places, self.config.places_per_batch, self.config.frames_per_place, rng)
+
+    def _loss(self, net: nn.Module, x: torch.Tensor, places: torch.Tensor) -> torch.Tensor:
+        d = net(x)
+        d2 = squared_distances(d, d)
+        same = places[:, None] == places[None, :]
+        eye = torch.eye(len(places), dtype=torch.bool)
+        return ranking_loss(d2, same & ~eye, ~same, self.config.margin, self.config.hard_negatives)
+
+    @torch.inference_mode()
+    def _val_loss(self, net, train, val) -> float:
+        def describe(images: torch.Tensor) -> torch.Tensor:
+            return torch.cat(
+                [net(normalise(images[s : s + 64], self.config.input_norm)) for s in range(0, len(images), 64)]
+            )
+
+        dt, dv = describe(train[0]), describe(val[0])
+        pt, pv = torch.from_numpy(train[1]), torch.from_numpy(val[1])
+        same = pv[:, None] == pt[None, :]
+        return float(
+            ranking_loss(squared_distances(dv, dt), same, ~same, self.config.margin, self.config.hard_negatives)
+        )
+
+
+def method_classes() -> dict[str, Callable[..., _CNNDescriptor]]:
+    """The CNN baselines by name."""
+    return {AMOSNetLike.name: AMOSNetLike, NetVLADLike.name: NetVLADLike}
