@@ -10,6 +10,15 @@ columns, the graph config the graphs must be built with, the model id, the match
     vectors = emb.embed([graph])  # (1, D) float32, unit length
 
 Imports numpy and onnxruntime only.
+
+.. warning::
+    Floating-point mode. The session is created with ``session.set_denormal_as_zero``: onnxruntime
+    then sets flush-to-zero and denormals-are-zero on the thread that creates **the process's first**
+    session, for good (the CPU's per-thread mode, which threads started from that thread afterwards
+    inherit; measured with onnxruntime 1.32, there is no way back from Python). A one-thread session
+    computes on the caller's thread, so create the embedder on the thread that will call it, or before
+    starting the threads that will (as ``vpr-serve`` does): on such threads batch-1 latency is 1.5 ms
+    instead of 2.2 ms. Numbers below 1.2e-38 then become 0 in everything those threads compute.
 """
 
 from __future__ import annotations

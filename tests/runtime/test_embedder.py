@@ -92,3 +92,34 @@ def test_bad_model_files_are_named(tiny_model, tmp_path):
         Embedder(tmp_path / "kmax.onnx")
     with pytest.raises(ValueError, match="threads"):
         Embedder(tiny_model, threads=0)
+
+
+FTZ_PROBE = r"""
+import json, sys, threading
+import numpy as np
+from vpr.runtime.embedder import Embedder
+
+def keeps_denormals():
+    return bool((np.array([1e-39], np.float32) * np.float32(1.0))[0] != 0)
+
+seen = {"before": keeps_denormals()}
+Embedder(sys.argv[1])
+seen["after"] = keeps_denormals()
+t = threading.Thread(target=lambda: seen.setdefault("thread_started_after", keeps_denormals()))
+t.start()
+t.join()
+print(json.dumps(seen))
+"""
+
+
+def test_the_creating_thread_and_threads_started_after_flush_denormals(tiny_model):
+    """What the Embedder's warning says (onnxruntime's session.set_denormal_as_zero), in a fresh process:
+    this one's threads were switched long ago by the Embedders of other tests."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", FTZ_PROBE, str(tiny_model)], capture_output=True, text=True, timeout=120, check=True
+    )
+    seen = json.loads(out.stdout.strip().splitlines()[-1])
+    assert seen == {"before": True, "after": False, "thread_started_after": False}

@@ -736,7 +736,9 @@ JSON_VALUES = st.recursive(
     st.none()
     | st.booleans()
     | st.integers(min_value=-(2**70), max_value=2**70)
-    | st.floats(allow_nan=False, allow_infinity=False)
+    # no subnormals: Embedders made by earlier tests left this thread flushing them to zero (onnxruntime's
+    # set_denormal_as_zero is per thread and for good, runtime/embedder.py), and hypothesis refuses them then
+    | st.floats(allow_nan=False, allow_infinity=False, allow_subnormal=False)
     | st.text(max_size=12),
     lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=6), children, max_size=4),
     max_leaves=12,
@@ -855,7 +857,7 @@ def mutated_messages(draw) -> list[bytes]:
             header["intrinsics"] = [value, 1.0, 1.0, 1.0]
         elif kind == "nan_depth":
             depth = np.full((H, W), np.nan, np.float32)
-            depth[draw(st.integers(0, H - 1))] = draw(st.floats(width=32))
+            depth[draw(st.integers(0, H - 1))] = draw(st.floats(width=32, allow_subnormal=False))
             frames[2:3] = [depth.tobytes()]
             if isinstance(header.get("arrays"), list) and len(header["arrays"]) > 1:
                 header["arrays"][1] = {"name": "depth", "encoding": "raw", "dtype": "float32", "shape": [H, W]}

@@ -22,7 +22,10 @@ SETTINGS = settings(max_examples=600, deadline=None, suppress_health_check=list(
 @pytest.fixture(scope="module")
 def served(tiny_model, tiny_world, tmp_path_factory):
     cfg = ServeConfig(bind="tcp://127.0.0.1:0", workers=2)
-    srv = Server(open_service(tiny_model, tmp_path_factory.mktemp("fuzz") / "places.npz", cfg), cfg)
+    # no segmenter: a frame without labels is one more request to refuse (no_labels)
+    srv = Server(
+        open_service(tiny_model, tmp_path_factory.mktemp("fuzz") / "places.npz", cfg, use_segmenter=False), cfg
+    )
     srv.start()
     frames = list(open_dataset(tiny_world))[:4]
     with Client(srv.endpoint, timeout_ms=10000) as c:
@@ -58,7 +61,8 @@ def _ask(sock: zmq.Socket, frames: list[bytes]) -> dict:
 
 
 JSON = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
+    # no subnormals: this thread flushes them to zero after the Embedders made here (runtime/embedder.py)
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False, allow_subnormal=False) | st.text(max_size=8),
     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner, max_size=3),
     max_leaves=8,
 )
