@@ -332,12 +332,20 @@ def _quantize(src: Path, dst: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    from vpr.export.segmenter import is_segmenter_checkpoint
+    from vpr.export.segmenter import main as export_segmenter_main
+
+    if any(is_segmenter_checkpoint(a) for a in argv if not a.startswith("-") and Path(a).is_file()):
+        return export_segmenter_main(argv)  # a vpr-train-seg checkpoint: its own exporter and flags
     p = argparse.ArgumentParser(
         prog="vpr-export",
         description="Export a vpr-train checkpoint to ONNX (fixed kmax, dynamic batch) with the metadata the "
         "runtime reads; checks parity torch vs onnxruntime before writing.",
     )
-    p.add_argument("checkpoint", type=Path, help="checkpoint.pt from vpr-train")
+    p.add_argument(
+        "checkpoint", type=Path, help="checkpoint.pt from vpr-train (or from vpr-train-seg: exports the segmenter)"
+    )
     p.add_argument("--out", type=Path, required=True, help="ONNX file to write")
     p.add_argument(
         "--graphs",
@@ -349,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log-probs", action="store_true", help="also output the class log-probabilities")
     p.add_argument("--opset", type=int, default=ExportConfig.opset, help="ONNX opset (17 or newer)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON line")
-    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    args = p.parse_args(argv)
     if args.opset < 17:
         p.error(f"--opset must be 17 or newer, got {args.opset}")
     cfg = ExportConfig(opset=args.opset, log_probs=args.log_probs, int8=args.int8)

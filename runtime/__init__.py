@@ -6,12 +6,13 @@ Modules:
     places   place labels from camera positions.
     readers  dataset readers: our simulator's format, SYNTHIA-SEQS, X-View AirSim.
     graph    scene graphs from semantic labels and depth (the paper's Algorithm 1).
+    segmenter  ONNX semantic segmentation: RGB(-D) to labels, for frames that come without them.
     embedder the ONNX model (from ``vpr-export``) on onnxruntime.
     placedb  the in-memory place database (``places.npz``).
     recognizer  frame -> graph -> embedding -> matches; ``db_cli`` is ``vpr-db``.
 
-The package ships a default model and a demo database (``default_model_path()``,
-``default_db_path()``); ``docs/default-model.md`` tells how they were made.
+The package ships a default model, a default segmenter and a demo database (``default_model_path()``,
+``default_segmenter_path()``, ``default_db_path()``); ``docs/default-model.md`` tells how they were made.
 """
 
 from importlib.metadata import PackageNotFoundError, version
@@ -46,3 +47,8 @@ def default_db_path() -> Path:
     """The shipped demo place database, built with the default model from the ``tiny`` world's
     ``day``/``forward`` traversal (``vpr-sim --preset tiny --seed 1``)."""
     return _shipped("places.npz", "demo place database")
+
+
+def default_segmenter_path() -> Path:
+    """The shipped default segmenter (ONNX, from ``vpr-train-seg`` and ``vpr-export``)."""
+    return _shipped("segmenter.onnx", "default segmenter")

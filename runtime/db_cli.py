@@ -5,8 +5,11 @@
     vpr-db eval DATASET [--db places.npz] [--model model.onnx] [--condition night --camera left] [--json]
 
 ``--model`` defaults to the shipped model (``vpr.runtime.default_model_path()``), ``--db`` to the shipped
-demo database (``default_db_path()``). ``build`` and ``eval`` take ``--condition``, ``--camera`` and
-``--sequence`` filters (comma-separated, may be repeated); an unknown value is an error listing the
+demo database (``default_db_path()``). Labels (``--labels``): ``auto`` uses a dataset's label images and
+segments the RGB of a dataset without them (an RGB-D-only one) with ``--segmenter`` (default: the shipped
+segmenter; ``--class-map`` for one of your own, ``docs/segmenter.md``); ``frame`` requires label images;
+``segmenter`` segments every frame even where labels exist. ``build`` and ``eval`` take ``--condition``,
+``--camera`` and ``--sequence`` filters (comma-separated, may be repeated); an unknown value is an error listing the
 dataset's values. ``build`` refuses to replace an existing file unless ``--force`` (or adds to it with
 ``--append``, which checks the model). Errors print ``vpr-db: error: <message>`` and exit 2.
 
@@ -24,14 +27,15 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vpr.runtime import default_db_path, default_model_path
+from vpr.runtime import default_db_path, default_model_path, default_segmenter_path
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.frame import Frame
 from vpr.runtime.metrics import pr_curve
 from vpr.runtime.placedb import DTYPES, PlaceDB
 from vpr.runtime.readers import Dataset, open_dataset
 from vpr.runtime.readers.cli import _values
-from vpr.runtime.recognizer import STAGES, Recognizer
+from vpr.runtime.recognizer import LABEL_SOURCES, STAGES, Recognizer
+from vpr.runtime.segmenter import Segmenter
 
 PROG = "vpr-db"
 
@@ -50,9 +54,39 @@ def _frames(
     return ds
 
 
-def _entry_metadata(frame: Frame) -> dict:
+def _entry_metadata(frame: Frame, segmenter: Segmenter | None, labels: str) -> dict:
     m = frame.meta
-    return {"source": m.source, "sequence": m.sequence, "condition": m.condition, "camera": m.camera, "index": m.index}
+    segmented = labels == "segmenter" or frame.labels is None
+    return {
+        "source": m.source,
+        "sequence": m.sequence,
+        "condition": m.condition,
+        "camera": m.camera,
+        "index": m.index,
+        "labels": f"segmenter {segmenter.info.model_id}" if segmented and segmenter is not None else "frame",
+    }
+
+
+def open_segmenter(
+    ds: Dataset,
+    labels: str = "auto",
+    segmenter: str | Path | Segmenter | None = None,
+    class_map: str | Path | None = None,
+) -> Segmenter | None:
+    """The segmenter the label source needs for ``ds``: none with ``labels="frame"``, or with ``"auto"``
+    on a dataset whose frames all have label images (unless ``segmenter`` is given); else the given one
+    or the shipped default."""
+    if labels not in LABEL_SOURCES:
+        raise ValueError(f"unknown label source {labels!r}; valid: {', '.join(LABEL_SOURCES)}")
+    if labels == "frame":
+        if segmenter is not None or class_map is not None:
+            raise ValueError("a segmenter or class map was given, but labels='frame' uses none")
+        return None
+    if isinstance(segmenter, Segmenter):
+        return segmenter
+    if labels == "auto" and segmenter is None and class_map is None and ds.has_labels:
+        return None
+    return Segmenter(segmenter or default_segmenter_path(), class_map=class_map)
 
 
 def build_db(
@@ -66,8 +100,12 @@ def build_db(
     append: bool = False,
     force: bool = False,
     progress: bool = True,
+    labels: str = "auto",
+    segmenter: str | Path | Segmenter | None = None,
+    class_map: str | Path | None = None,
 ) -> Path:
-    """Enrol every (filtered) frame of a dataset that has a place label; returns the saved file."""
+    """Enrol every (filtered) frame of a dataset that has a place label; returns the saved file. Each
+    entry's metadata says where its labels came from (``"frame"`` or ``"segmenter <id>"``)."""
     out = Path(out)
     if out.exists() and not (append or force):
         raise ValueError(f"{out} exists: pass --append to add to it or --force to replace it")
@@ -78,13 +116,14 @@ def build_db(
         if append and out.exists()
         else PlaceDB(embedder.dim, embedder.model_id, dtype)
     )
-    rec = Recognizer(embedder, db)
+    seg = open_segmenter(ds, labels, segmenter, class_map)
+    rec = Recognizer(embedder, db, segmenter=seg, labels=labels)
     skipped = 0
     for frame in tqdm(ds, total=len(ds), desc="enrolling", unit="frame", disable=not progress):
         if frame.meta.place < 0:
             skipped += 1
             continue
-        rec.enrol(frame, frame.meta.place, _entry_metadata(frame))
+        rec.enrol(frame, frame.meta.place, _entry_metadata(frame, seg, labels))
     if skipped == len(ds):
         raise ValueError(f"none of the {len(ds)} frames has a place label; nothing to enrol")
     if skipped:
@@ -101,6 +140,9 @@ def evaluate_db(
     sequences: Sequence[str] | None = None,
     ks: tuple[int, ...] = (1, 5, 10),
     progress: bool = True,
+    labels: str = "auto",
+    segmenter: str | Path | Segmenter | None = None,
+    class_map: str | Path | None = None,
 ) -> dict:
     """Query every (filtered) frame against the database: Recall@K, the PR-curve area (VPR-Bench),
     the recall at 100% precision and per-stage latency (median and 95th percentile, ms)."""
@@ -108,7 +150,8 @@ def evaluate_db(
     db_path = Path(db or default_db_path())
     places = PlaceDB.load(db_path, model_id=embedder.model_id)
     ds = _frames(dataset, conditions, cameras, sequences)
-    rec = Recognizer(embedder, places, k=max(ks))
+    seg = open_segmenter(ds, labels, segmenter, class_map)
+    rec = Recognizer(embedder, places, k=max(ks), segmenter=seg, labels=labels)
     hits, top1, query_places = [], [], []
     timings: dict[str, list[float]] = {s: [] for s in (*STAGES, "total")}
     for frame in tqdm(ds, total=len(ds), desc="querying", unit="frame", disable=not progress):
@@ -134,6 +177,8 @@ def evaluate_db(
         "database_entries": len(places),
         "database_places": len(np.unique(places.places)),
         "model_id": embedder.model_id,
+        "labels": labels,
+        "segmenter_id": None if seg is None else seg.info.model_id,
     }
     for s, v in timings.items():
         out[f"{s}_ms_median"] = float(np.median(v))
@@ -153,6 +198,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     def model(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--model", type=Path, help="ONNX model from vpr-export (default: the shipped model)")
+        sp.add_argument(
+            "--labels",
+            choices=LABEL_SOURCES,
+            default="auto",
+            help="auto: the dataset's label images, or the segmenter where it has none; frame: label images "
+            "only; segmenter: segment every frame",
+        )
+        sp.add_argument("--segmenter", type=Path, help="ONNX segmenter (default: the shipped one)")
+        sp.add_argument("--class-map", type=Path, help="class-map JSON for a segmenter of your own (docs/segmenter.md)")
 
     b = sub.add_parser("build", help="enrol a dataset's frames into a place database")
     b.add_argument("dataset", type=Path, help="dataset folder (any format the readers know)")
@@ -194,6 +248,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 args.append,
                 args.force,
                 not args.quiet,
+                args.labels,
+                args.segmenter,
+                args.class_map,
             )
             s = PlaceDB.load(path).summary()
             print(f"wrote {path}: {s['entries']} entries of {s['places']} places (model {s['model_id']})")
@@ -213,6 +270,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 _values(args.camera),
                 _values(args.sequence),
                 progress=not args.quiet,
+                labels=args.labels,
+                segmenter=args.segmenter,
+                class_map=args.class_map,
             )
             if args.json:
                 print(json.dumps(m))

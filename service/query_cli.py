@@ -4,7 +4,9 @@
     vpr-query --rgb a.png --depth a_depth.png --labels a_labels.png --intrinsics 160,160,159.5,119.5
     vpr-query --ping | --info | --stats
 
-Depth files are 16-bit PNGs in millimetres (0 = no reading); labels are 8-bit PNGs of class ids.
+Depth files are 16-bit PNGs in millimetres (0 = no reading); labels are 8-bit PNGs of class ids. A frame
+goes without labels when it has none (``--labels`` not given, an RGB-D-only dataset) or with
+``--no-labels``: the server segments its RGB.
 Errors print ``vpr-query: error: <message>`` and exit 2 (no reply in time: exit 3).
 """
 
@@ -61,6 +63,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--depth", type=Path, help="one frame: 16-bit depth PNG, millimetres")
     p.add_argument("--labels", type=Path, help="one frame: 8-bit label PNG")
     p.add_argument("--intrinsics", help="one frame: fx,fy,cx,cy")
+    p.add_argument(
+        "--no-labels", action="store_true", help="send RGB-D only, without the dataset's labels: the server segments"
+    )
     p.add_argument("-k", type=int, default=5, help="matches per query")
     p.add_argument("--ping", action="store_true", help="only check the server answers")
     p.add_argument("--info", action="store_true", help="print the server's model and database")
@@ -101,7 +106,8 @@ def _dataset(c: Client, args: argparse.Namespace) -> int:
     hits, round_trips = [], []
     for frame in ds:
         t0 = time.perf_counter()
-        r = c.query(frame.rgb, frame.depth, frame.intrinsics.as_tuple(), labels=frame.labels, k=args.k)
+        labels = None if args.no_labels else frame.labels
+        r = c.query(frame.rgb, frame.depth, frame.intrinsics.as_tuple(), labels=labels, k=args.k)
         round_trips.append(1e3 * (time.perf_counter() - t0))
         best = r["matches"][0] if r["matches"] else None
         if frame.meta.place >= 0 and best is not None:

@@ -1,6 +1,7 @@
 """``vpr-serve``: the ZeroMQ request/reply service (protocol: ``docs/protocol.md``).
 
-    vpr-serve --db places.npz [--model model.onnx] [--bind tcp://127.0.0.1:5555] [--workers 2]
+    vpr-serve --db places.npz [--model model.onnx] [--segmenter seg.onnx [--class-map map.json]]
+              [--bind tcp://127.0.0.1:5555] [--workers 2]
     vpr-serve keys --out keys/ --name robot1        # a CURVE key pair (zmq.auth)
 
 A ROUTER front end (clients: REQ, or DEALER sending an empty delimiter frame first) feeds a pool of
@@ -13,6 +14,11 @@ compacted into ``places.npz`` by ``save`` and on SIGTERM/SIGINT.
 
 Without ``--db`` the server works on ``./places.npz``, copied from the shipped demo database the first
 time, so that enrolments are never written into the installed package.
+
+A frame sent with labels is used as it is; a frame without them (RGB-D only) is segmented by the
+server's segmenter: the shipped one unless ``--segmenter`` names another (a user's own ONNX model plugs
+in with ``--class-map``, ``docs/segmenter.md``); ``--no-segmenter`` makes such frames an error
+(``no_labels``).
 """
 
 from __future__ import annotations
@@ -35,11 +41,12 @@ import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 
-from vpr.runtime import default_db_path, default_model_path
+from vpr.runtime import default_db_path, default_model_path, default_segmenter_path
 from vpr.runtime.classes import class_table_json
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.placedb import UnknownEntryError
 from vpr.runtime.recognizer import STAGES, Recognizer
+from vpr.runtime.segmenter import Segmenter
 from vpr.service import protocol as P
 from vpr.service.journal import DurableDB
 
@@ -62,11 +69,13 @@ class ServeConfig:
 class Service:
     """The request handler, without sockets: frames in, reply bytes out; never raises."""
 
-    def __init__(self, embedder: Embedder, db: DurableDB, config: ServeConfig | None = None) -> None:
+    def __init__(
+        self, embedder: Embedder, db: DurableDB, config: ServeConfig | None = None, segmenter: Segmenter | None = None
+    ) -> None:
         self.config = config or ServeConfig()
-        self.embedder, self.ddb = embedder, db
+        self.embedder, self.ddb, self.segmenter = embedder, db, segmenter
         # queries read the arrays that enroll/remove replace: the recogniser takes the journal's lock for them
-        self.recognizer = Recognizer(embedder, db.db, k=self.config.k, lock=db.lock)
+        self.recognizer = Recognizer(embedder, db.db, k=self.config.k, lock=db.lock, segmenter=segmenter)
         self._lock = threading.Lock()
         self._counts: collections.Counter[str] = collections.Counter()
         self._latency: dict[str, collections.deque[float]] = {
@@ -112,11 +121,12 @@ class Service:
             "classes": class_table_json(),
             "db_size": len(self.ddb.db),
             "protocol": P.PROTOCOL_VERSION,
+            "segmenter_id": None if self.segmenter is None else self.segmenter.info.model_id,
         }
 
     def _need_labels(self, req: P.Request) -> None:
         assert req.frame is not None
-        if req.frame.labels is None:
+        if req.frame.labels is None and self.segmenter is None:
             raise P.ProtocolError(
                 P.NO_LABELS, "the frame has no labels and this server has no segmenter: send labels", req.id
             )
@@ -134,16 +144,23 @@ class Service:
             "timings": out["timings_ms"],
             "num_nodes": out["num_nodes"],
             "dropped": out["dropped"],
+            "labels_from": out["labels_from"],
         }
 
     def _op_enroll(self, req: P.Request, peer: str) -> dict:
         self._need_labels(req)
         t0 = time.perf_counter()
-        e, _, timings = self.recognizer.embed(req.frame)
+        e, _, timings, source = self.recognizer.embed(req.frame)
         client = str(req.header.get("client") or peer)
         entry, duplicate = self.ddb.enroll(e, req.place, req.pose, req.metadata, request_key=f"{client}:{req.id!r}")
-        timings["journal"] = 1e3 * (time.perf_counter() - t0) - timings["graph"] - timings["embed"]
-        return {"entry_id": entry, "duplicate": duplicate, "db_size": len(self.ddb.db), "timings": timings}
+        timings["journal"] = 1e3 * (time.perf_counter() - t0) - sum(timings.values())
+        return {
+            "entry_id": entry,
+            "duplicate": duplicate,
+            "db_size": len(self.ddb.db),
+            "timings": timings,
+            "labels_from": source,
+        }
 
     def _op_remove(self, req: P.Request, peer: str) -> dict:
         client = str(req.header.get("client") or peer)
@@ -289,9 +306,23 @@ class Server:
         self.service.ddb.close()
 
 
-def open_service(model: str | Path | None, db: str | Path | None, config: ServeConfig) -> Service:
-    """Load the model and the (journaled) database; without ``db``, ``./places.npz`` seeded from the demo."""
+def open_service(
+    model: str | Path | None,
+    db: str | Path | None,
+    config: ServeConfig,
+    segmenter: str | Path | None = None,
+    class_map: str | Path | None = None,
+    use_segmenter: bool = True,
+) -> Service:
+    """Load the model, the segmenter (the shipped one unless ``segmenter`` names another; none with
+    ``use_segmenter=False``) and the (journaled) database; without ``db``, ``./places.npz`` seeded from
+    the demo."""
     embedder = Embedder(model or default_model_path(), threads=config.onnx_threads)
+    seg = None
+    if use_segmenter:
+        seg = Segmenter(segmenter or default_segmenter_path(), class_map=class_map, threads=config.onnx_threads)
+    elif segmenter is not None or class_map is not None:
+        raise ValueError("--no-segmenter contradicts --segmenter/--class-map; give one or the other")
     if db is None:
         db = Path("places.npz")
         if not db.exists():
@@ -301,7 +332,7 @@ def open_service(model: str | Path | None, db: str | Path | None, config: ServeC
     if not db.exists():
         log.info("%s does not exist: starting an empty database", db)
     ddb = DurableDB(db, embedder.model_id, embedder.dim)
-    return Service(embedder, ddb, config)
+    return Service(embedder, ddb, config, segmenter=seg)
 
 
 def _keys(argv: Sequence[str]) -> int:
@@ -322,6 +353,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="vpr-serve", description="Serve place recognition over ZeroMQ (docs/protocol.md).")
     p.add_argument("--db", type=Path, help="places.npz to serve and enrol into (default: ./places.npz from the demo)")
     p.add_argument("--model", type=Path, help="ONNX model from vpr-export (default: the shipped model)")
+    p.add_argument(
+        "--segmenter", type=Path, help="ONNX segmenter for frames sent without labels (default: the shipped one)"
+    )
+    p.add_argument("--class-map", type=Path, help="class-map JSON for a segmenter of your own (docs/segmenter.md)")
+    p.add_argument(
+        "--no-segmenter", action="store_true", help="load no segmenter: frames without labels get a no_labels error"
+    )
     p.add_argument("--bind", default=DEFAULT_BIND, help="ZeroMQ endpoint to bind")
     p.add_argument("--workers", type=int, default=ServeConfig.workers, help="worker threads")
     p.add_argument("--curve-secret-file", type=Path, help="server secret key file: turns on CURVE encryption")
@@ -333,7 +371,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         bind=args.bind, workers=args.workers, curve_secret_file=args.curve_secret_file, curve_clients=args.curve_clients
     )
     try:
-        server = Server(open_service(args.model, args.db, config), config)
+        service = open_service(
+            args.model, args.db, config, args.segmenter, args.class_map, use_segmenter=not args.no_segmenter
+        )
+        server = Server(service, config)
         endpoint = server.start()
     except (ValueError, FileNotFoundError) as exc:
         print(f"vpr-serve: error: {exc}", file=sys.stderr)

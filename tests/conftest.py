@@ -70,3 +70,30 @@ def tiny_model(tmp_path_factory, tiny_checkpoint, tiny_dense_graphs) -> Path:
 
     out = tmp_path_factory.mktemp("onnx") / "model.onnx"
     return export_model(tiny_checkpoint, out, graphs=tiny_dense_graphs).path
+
+
+@pytest.fixture(scope="session")
+def tiny_rgbd_world(tmp_path_factory) -> Path:
+    """The `tiny` world (seed 1) written RGB-D only (``vpr-sim --no-labels``): no label images."""
+    pytest.importorskip("embreex")
+    from vpr.sim.config import preset
+    from vpr.sim.generate import generate_dataset
+
+    return generate_dataset(
+        preset("tiny", seed=1, labels=False), tmp_path_factory.mktemp("rgbd") / "tiny", workers=1, progress=False
+    )
+
+
+@pytest.fixture(scope="session")
+def tiny_segmenter(tmp_path_factory, tiny_world) -> Path:
+    """A tiny RGB-D segmenter trained for one epoch on the tiny world, exported to ONNX."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnxscript")
+    from vpr.export.segmenter import export_segmenter
+    from vpr.models.train_seg import SegTrainConfig, train_segmenter
+
+    root = tmp_path_factory.mktemp("seg")
+    cfg = SegTrainConfig(
+        preset="tiny", input="rgbd", epochs=1, batch_size=4, crop_width=96, crop_height=64, threads=1, val_frames=2
+    )
+    return export_segmenter(train_segmenter(tiny_world, root / "run", cfg, progress=False), root / "seg.onnx").path

@@ -75,3 +75,41 @@ def test_a_torch_free_runtime_builds_a_db_and_finds_every_frames_place_first(tin
     report = json.loads(out.stdout.strip().splitlines()[-1])
     assert report["torch"] is False and report["entries"] == 32
     assert report["ranks"] == [1] * 32
+
+
+E2E_RGBD = r"""
+import json, sys
+sys.meta_path.insert(0, type("BlockTorch", (), {"find_spec": staticmethod(
+    lambda name, path=None, target=None: (_ for _ in ()).throw(ImportError("torch is blocked"))
+    if name == "torch" or name.startswith("torch.") else None)})())
+from vpr.runtime.db_cli import build_db
+from vpr.runtime.embedder import Embedder
+from vpr.runtime.placedb import PlaceDB
+from vpr.runtime.readers import open_dataset
+from vpr.runtime.recognizer import Recognizer
+from vpr.runtime.segmenter import Segmenter
+world, model, seg, out = sys.argv[1:5]
+path = build_db(world, out, model, progress=False, segmenter=seg)
+emb = Embedder(model)
+rec = Recognizer(emb, PlaceDB.load(path, model_id=emb.model_id), segmenter=Segmenter(seg))
+best, sources = [], set()
+for frame in open_dataset(world):
+    r = rec.recognize(frame)
+    best.append(r.matches[0].similarity)
+    sources.add(r.labels_from)
+print(json.dumps({"best": best, "sources": sorted(sources), "entries": len(rec.db), "torch": "torch" in sys.modules}))
+"""
+
+
+def test_a_torch_free_runtime_enrols_and_recognises_rgbd_only_frames(
+    tiny_rgbd_world, tiny_model, tiny_segmenter, tmp_path
+):
+    args = [str(tiny_rgbd_world), str(tiny_model), str(tiny_segmenter), str(tmp_path / "places.npz")]
+    out = subprocess.run(
+        [sys.executable, "-c", E2E_RGBD, *args], capture_output=True, text=True, timeout=300, check=False
+    )
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["torch"] is False and report["entries"] == 32 and report["sources"] == ["segmenter"]
+    # every frame, segmented again at query time, finds its own entry's embedding (or an equal one)
+    assert min(report["best"]) > 0.9999

@@ -15,6 +15,7 @@ def test_readme_has_the_two_setup_commands():
     main = next(c for c in cmds if "vpr-sim --preset tiny" in c)
     # the main job recognises with the shipped model in-process, then through the service and its client
     assert "vpr-db eval data/tiny" in main and "vpr-serve" in main and "vpr-query data/tiny" in main
+    assert "--no-labels" in main  # RGB-D only: the shipped segmenter labels every frame
     assert any(c.endswith("python -m pytest") for c in cmds)
 
 

@@ -103,3 +103,16 @@ def test_cli_prints_a_json_report_and_names_errors(tiny_checkpoint, tmp_path, ca
     assert "must be an .onnx file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main([str(tiny_checkpoint), "--out", str(out), "--opset", "13"])
+
+
+def test_vpr_export_takes_a_segmenter_checkpoint_too(tiny_segmenter, tmp_path, capsys):
+    from vpr.runtime.segmenter import Segmenter
+
+    ckpt = tiny_segmenter.parent / "run" / "checkpoint.pt"
+    out = tmp_path / "seg.onnx"
+    assert main([str(ckpt), "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["model_id"].startswith("seg-") and Segmenter(out).info.model_id == report["model_id"]
+    with pytest.raises(SystemExit):  # --graphs is the graph model's flag: argparse names it
+        main([str(ckpt), "--out", str(tmp_path / "x.onnx"), "--graphs", "g.npz"])
+    assert "unrecognized arguments: --graphs" in capsys.readouterr().err

@@ -4,10 +4,15 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from vpr.runtime.db_cli import main
+from vpr.runtime.embedder import Embedder
+from vpr.runtime.graph import build_graph
 from vpr.runtime.placedb import PlaceDB
+from vpr.runtime.readers import open_dataset
+from vpr.runtime.segmenter import Segmenter
 
 
 def test_build_info_eval_with_filters(tiny_model, tiny_world, tmp_path, capsys):
@@ -91,3 +96,38 @@ def test_the_shipped_model_and_demo_database_work_together(tiny_world, capsys):
     assert main(["eval", str(tiny_world), "--condition", "night", "--camera", "left", "--json", "--quiet"]) == 0
     m = json.loads(capsys.readouterr().out)
     assert m["queries"] == 8 and m["model_id"] == emb.model_id and 0.0 <= m["recall@1"] <= 1.0
+
+
+def test_an_rgbd_only_dataset_is_enrolled_and_evaluated_through_the_segmenter(
+    tiny_model, tiny_segmenter, tiny_rgbd_world, tmp_path, capsys
+):
+    db = tmp_path / "places.npz"
+    args = ["--model", str(tiny_model), "--segmenter", str(tiny_segmenter), "--quiet"]
+    assert main(["build", str(tiny_rgbd_world), "--out", str(db), "--camera", "forward", *args]) == 0
+    places = PlaceDB.load(db)
+    assert len(places) == 16 and all(m["labels"].startswith("segmenter seg-") for m in places.metadata)
+    # each entry is the embedding of the graph of the segmenter's labels for that frame
+    emb, seg = Embedder(tiny_model), Segmenter(tiny_segmenter)
+    frames = open_dataset(tiny_rgbd_world).select(cameras={"forward"})
+    for i in (0, 7, 15):
+        f = frames[i]
+        graph = build_graph(seg.segment(f.rgb, f.depth), f.depth, f.intrinsics, emb.graph_config)
+        np.testing.assert_allclose(places.embeddings[i], emb.embed(graph)[0], atol=1e-5)
+    assert main(["eval", str(tiny_rgbd_world), "--db", str(db), "--camera", "forward", "--json", *args]) == 0
+    m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert m["queries"] == 16 and m["segmenter_id"] == seg.info.model_id and m["segment_ms_median"] > 0
+    # label images are required with --labels frame: a clear error, and the database is untouched
+    before = db.read_bytes()
+    code = main(["eval", str(tiny_rgbd_world), "--db", str(db), "--model", str(tiny_model), "--labels", "frame"])
+    assert code == 2 and "no semantic labels" in capsys.readouterr().err and db.read_bytes() == before
+
+
+def test_labels_segmenter_segments_a_labelled_dataset(tiny_model, tiny_segmenter, tiny_world, tmp_path, capsys):
+    db = tmp_path / "places.npz"
+    args = ["--model", str(tiny_model), "--quiet", "--condition", "day", "--camera", "left"]
+    assert main(["build", str(tiny_world), "--out", str(db), *args]) == 0
+    assert {m["labels"] for m in PlaceDB.load(db).metadata} == {"frame"}
+    seg = ["--labels", "segmenter", "--segmenter", str(tiny_segmenter)]
+    assert main(["eval", str(tiny_world), "--db", str(db), "--json", *args, *seg]) == 0
+    m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert m["labels"] == "segmenter" and m["queries"] == 8

@@ -61,3 +61,41 @@ def test_frames_without_labels_are_refused(tiny_model, frames):
     with pytest.raises(ValueError, match="expected a Frame"):
         rec.recognize("frame")
     assert len(rec.db) == 1
+
+
+def test_labels_come_from_the_frame_or_the_segmenter(tiny_model, tiny_segmenter, frames):
+    from vpr.runtime.graph import build_graph
+    from vpr.runtime.segmenter import Segmenter
+
+    emb, seg = Embedder(tiny_model), Segmenter(tiny_segmenter)
+    f = frames[5]
+    bare = replace(f, labels=None)
+    auto = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), segmenter=seg)
+    labels, source = auto.labels(f)
+    assert source == "frame" and labels is f.labels
+    labels, source = auto.labels(bare)
+    assert source == "segmenter" and labels.shape == f.labels.shape and labels.dtype == np.uint8
+    np.testing.assert_array_equal(labels, seg.segment(f.rgb, f.depth))
+    # the embedding of a frame without labels is that of the graph of the segmenter's labels
+    want = emb.embed(build_graph(labels, f.depth, f.intrinsics, emb.graph_config))[0]
+    got, _, timings, source = auto.embed(bare)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    assert source == "segmenter" and timings["segment"] > 0
+    # "segmenter" ignores the frame's own labels; "frame" refuses a frame without them
+    forced = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), segmenter=seg, labels="segmenter")
+    assert forced.labels(f)[1] == "segmenter"
+    only = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), segmenter=seg, labels="frame")
+    with pytest.raises(ValueError, match="labels must come with the frame"):
+        only.labels(bare)
+    auto.enrol(bare, bare.meta.place)
+    r = auto.recognize(bare)
+    assert r.labels_from == "segmenter" and r.to_json()["labels_from"] == "segmenter"
+    assert r.matches[0].similarity == pytest.approx(1.0, abs=1e-4)
+
+
+def test_bad_label_sources_are_named(tiny_model):
+    emb = Embedder(tiny_model)
+    with pytest.raises(ValueError, match="valid: auto, frame, segmenter"):
+        Recognizer(emb, PlaceDB(emb.dim, emb.model_id), labels="gt")
+    with pytest.raises(ValueError, match="needs a segmenter"):
+        Recognizer(emb, PlaceDB(emb.dim, emb.model_id), labels="segmenter")

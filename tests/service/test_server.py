@@ -31,9 +31,9 @@ def frames(tiny_world):
 
 
 @pytest.fixture
-def server(tiny_model, tmp_path):
+def server(tiny_model, tiny_segmenter, tmp_path):
     cfg = ServeConfig(bind="tcp://127.0.0.1:0", workers=2)
-    srv = Server(open_service(tiny_model, tmp_path / "places.npz", cfg), cfg)
+    srv = Server(open_service(tiny_model, tmp_path / "places.npz", cfg, segmenter=tiny_segmenter), cfg)
     srv.start()
     yield srv
     srv.stop(save=False)
@@ -75,12 +75,33 @@ def test_enrolled_frames_are_found_and_every_op_answers(server, frames):
         assert Path(saved["path"]).is_file() and PlaceDB.load(saved["path"]).summary()["entries"] == saved["db_size"]
 
 
-def test_frames_without_labels_get_a_clear_error(server, frames):
-    f = frames[0]
+def test_frames_without_labels_are_segmented_by_the_server(server, frames):
+    f = frames[6]
     with _client(server.endpoint) as c:
-        with pytest.raises(ServiceError) as exc:
-            c.query(f.rgb, f.depth, f.intrinsics.as_tuple())
-        assert exc.value.code == P.NO_LABELS and "labels" in exc.value.message
+        assert c.info()["segmenter_id"] == server.service.segmenter.info.model_id
+        r = c.enroll(f.rgb, f.depth, f.intrinsics.as_tuple(), place=f.meta.place)  # RGB-D only
+        assert r["labels_from"] == "segmenter" and r["timings"]["segment"] > 0
+        q = c.query(f.rgb, f.depth, f.intrinsics.as_tuple())
+        assert q["labels_from"] == "segmenter" and q["matches"][0]["entry_id"] == r["entry_id"]
+        assert q["matches"][0]["similarity"] == pytest.approx(1.0, abs=1e-4)
+        assert _send(c, f)["labels_from"] == "frame"  # labels sent with the frame are used as they are
+
+
+def test_without_a_segmenter_frames_without_labels_get_a_clear_error(tiny_model, tmp_path, frames):
+    cfg = ServeConfig(bind="tcp://127.0.0.1:0", workers=1)
+    srv = Server(open_service(tiny_model, tmp_path / "places.npz", cfg, use_segmenter=False), cfg)
+    srv.start()
+    f = frames[0]
+    try:
+        with _client(srv.endpoint) as c:
+            with pytest.raises(ServiceError) as exc:
+                c.query(f.rgb, f.depth, f.intrinsics.as_tuple())
+            assert exc.value.code == P.NO_LABELS and "labels" in exc.value.message
+            assert c.info()["segmenter_id"] is None
+    finally:
+        srv.stop(save=False)
+    with pytest.raises(ValueError, match="--no-segmenter contradicts"):
+        open_service(tiny_model, tmp_path / "p.npz", cfg, segmenter=tmp_path / "s.onnx", use_segmenter=False)
 
 
 def test_a_retried_enrolment_is_not_enrolled_twice(server, frames):
@@ -204,6 +225,7 @@ def _spawn(model: Path, db: Path, port: int) -> subprocess.Popen:
         f"tcp://127.0.0.1:{port}",
         "--log-level",
         "warning",
+        "--no-segmenter",
     ]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -256,7 +278,7 @@ def test_curve_lets_only_allowed_clients_in(tiny_model, frames, tmp_path):
     cfg = ServeConfig(
         bind="tcp://127.0.0.1:0", workers=1, curve_secret_file=keys / "server.key_secret", curve_clients=allowed
     )
-    srv = Server(open_service(tiny_model, tmp_path / "places.npz", cfg), cfg)
+    srv = Server(open_service(tiny_model, tmp_path / "places.npz", cfg, use_segmenter=False), cfg)
     endpoint = srv.start()
     try:
         with Client(endpoint, timeout_ms=5000, curve=(keys / "server.key", keys / "robot.key_secret")) as c:
@@ -313,8 +335,8 @@ def test_vpr_query_sends_image_files(server, frames, tmp_path, capsys):
     assert best["place"] == f.meta.place and best["similarity"] > 0.99  # millimetre depth: nearly the same graph
     assert query_main(["--connect", server.endpoint, *files[:4], "--intrinsics", "1,2"]) == 2
     assert "fx,fy,cx,cy" in capsys.readouterr().err
-    assert query_main(["--connect", server.endpoint, *files]) == 2  # no labels: the server says so
-    assert "no_labels" in capsys.readouterr().err
+    assert query_main(["--connect", server.endpoint, *files]) == 0  # no labels: the server segments the RGB
+    assert json.loads(capsys.readouterr().out)["labels_from"] == "segmenter"
 
 
 def test_a_slow_request_does_not_hold_up_the_others(server, frames, monkeypatch):
