@@ -56,6 +56,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--condition", type=_names, help="only these conditions (comma-separated)")
     p.add_argument("--camera", type=_names, help="only these cameras (comma-separated)")
     p.add_argument("--sequence", type=_names, help="only these sequences (comma-separated)")
+    p.add_argument(
+        "--segmenter",
+        type=Path,
+        help="build every graph from this ONNX segmenter's labels instead of the label images (docs/segmenter.md)",
+    )
     p.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -105,7 +110,9 @@ def main(argv: list[str] | None = None) -> int:
             out = save_graph_png(frame, graph, args.out)
             print(f"{out}: {graph.num_nodes} nodes, {graph.num_edges} edges ({frame.meta.source})")
             return 0
-        out = build_graph_dataset(ds, args.out, config, workers=args.workers, progress=not args.quiet)
+        out = build_graph_dataset(
+            ds, args.out, config, workers=args.workers, progress=not args.quiet, segmenter=args.segmenter
+        )
         print(GraphDataset.load(out).summary())
     except (ValueError, FileNotFoundError) as exc:
         p.error(str(exc))

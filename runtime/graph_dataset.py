@@ -21,6 +21,7 @@ from tqdm import tqdm
 from vpr.runtime.classes import class_table_json
 from vpr.runtime.graph import GraphConfig, SceneGraph, build_graph, feature_names
 from vpr.runtime.readers import Dataset, open_dataset
+from vpr.runtime.segmenter import Segmenter
 
 FORMAT_NAME = "graphvpr-graphs"
 FORMAT_VERSION = 1
@@ -39,11 +40,19 @@ class GraphRecord:
     source: str
 
 
-def graph_of_frame(dataset: Dataset, i: int, config: GraphConfig) -> tuple[SceneGraph, GraphRecord]:
+def graph_of_frame(
+    dataset: Dataset, i: int, config: GraphConfig, segmenter: Segmenter | None = None
+) -> tuple[SceneGraph, GraphRecord]:
+    """The graph of frame ``i``: of the segmenter's labels when a segmenter is given, else of the frame's
+    own label image."""
     frame = dataset[i]
-    if frame.labels is None:
-        raise ValueError(f"{frame.meta.source}: the frame has no label image; graphs need labels (or a segmenter)")
-    g = build_graph(frame.labels, frame.depth, frame.intrinsics, config)
+    if segmenter is not None:
+        labels = segmenter.segment(frame.rgb, frame.depth)
+    elif frame.labels is None:
+        raise ValueError(f"{frame.meta.source}: the frame has no label image; graphs need labels (or --segmenter)")
+    else:
+        labels = frame.labels
+    g = build_graph(labels, frame.depth, frame.intrinsics, config)
     m = frame.meta
     return g, GraphRecord(m.place, m.sequence, m.condition, m.camera, m.index, m.source)
 
@@ -51,16 +60,17 @@ def graph_of_frame(dataset: Dataset, i: int, config: GraphConfig) -> tuple[Scene
 _WORKER: dict[str, object] = {}
 
 
-def _init_worker(dataset: Dataset, config: GraphConfig) -> None:
+def _init_worker(dataset: Dataset, config: GraphConfig, segmenter: str | None = None) -> None:
     import cv2
 
     cv2.setNumThreads(1)
     _WORKER["dataset"], _WORKER["config"] = dataset, config
+    _WORKER["segmenter"] = None if segmenter is None else Segmenter(segmenter, threads=1)
 
 
 def _build_chunk(indices: list[int]) -> list[tuple[int, SceneGraph, GraphRecord]]:
-    ds, cfg = _WORKER["dataset"], _WORKER["config"]
-    return [(i, *graph_of_frame(ds, i, cfg)) for i in indices]  # type: ignore[arg-type]
+    ds, cfg, seg = _WORKER["dataset"], _WORKER["config"], _WORKER["segmenter"]
+    return [(i, *graph_of_frame(ds, i, cfg, seg)) for i in indices]  # type: ignore[arg-type]
 
 
 def build_graph_dataset(
@@ -69,8 +79,12 @@ def build_graph_dataset(
     config: GraphConfig,
     workers: int | None = None,
     progress: bool = True,
+    segmenter: str | Path | None = None,
 ) -> Path:
-    """Build the graph of every frame of ``dataset`` and write them to ``out`` (``.npz``); returns ``out``."""
+    """Build the graph of every frame of ``dataset`` and write them to ``out`` (``.npz``); returns ``out``.
+    With ``segmenter`` (an ONNX file, ``docs/segmenter.md``) every graph is built from its labels instead
+    of the dataset's label images (a model trained on such graphs sees what the runtime gives it on
+    RGB-D-only frames); the file records the segmenter's id in ``labels``."""
     ds = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)
     if len(ds) == 0:
         raise ValueError(f"{ds.root}: no frames to build graphs of (check the filters)")
@@ -80,13 +94,15 @@ def build_graph_dataset(
     chunks = [list(range(s, min(s + CHUNK, len(ds)))) for s in range(0, len(ds), CHUNK)]
     results: list[tuple[SceneGraph, GraphRecord] | None] = [None] * len(ds)
     workers = workers or os.cpu_count() or 1
+    seg_path = None if segmenter is None else str(segmenter)
+    labels = "frame" if seg_path is None else f"segmenter {Segmenter(seg_path).info.model_id}"  # checks it early
     bar = tqdm(total=len(ds), desc="graphs", unit="frame", disable=not progress)
     if workers == 1:
-        _init_worker(ds, config)
+        _init_worker(ds, config, seg_path)
         done = map(_build_chunk, chunks)
         pool = None
     else:
-        pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(ds, config))
+        pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(ds, config, seg_path))
         done = pool.imap_unordered(_build_chunk, chunks)
     try:
         for chunk in done:
@@ -101,7 +117,7 @@ def build_graph_dataset(
     graphs = [r[0] for r in results if r is not None]
     records = [r[1] for r in results if r is not None]
     assert len(graphs) == len(ds)
-    write_graphs(out, graphs, records, config, source=str(ds.root), source_format=type(ds).__name__)
+    write_graphs(out, graphs, records, config, source=str(ds.root), source_format=type(ds).__name__, labels=labels)
     return out
 
 
@@ -112,6 +128,7 @@ def write_graphs(
     config: GraphConfig,
     source: str,
     source_format: str,
+    labels: str = "frame",
 ) -> Path:
     node_ptr = np.concatenate(([0], np.cumsum([g.num_nodes for g in graphs]))).astype(np.int64)
     edge_ptr = np.concatenate(([0], np.cumsum([g.num_edges for g in graphs]))).astype(np.int64)
@@ -129,6 +146,7 @@ def write_graphs(
         "classes": np.array(json.dumps(class_table_json())),
         "source": np.array(source),
         "source_format": np.array(source_format),
+        "labels": np.array(labels),  # "frame" (the dataset's label images) or "segmenter <id>"
         "node_ptr": node_ptr,
         "edge_ptr": edge_ptr,
         "features": cat("features", (f,), np.float32).reshape(-1, f),
@@ -168,6 +186,9 @@ class GraphDataset:
         self.condition = arrays["condition"]
         self.camera = arrays["camera"]
         self.frame_index = arrays["frame_index"]
+        #: where the node labels came from: "frame" (label images) or "segmenter <id>" (files of older
+        #: versions have no such field: label images)
+        self.labels = str(arrays["labels"]) if "labels" in arrays else "frame"
 
     @classmethod
     def load(cls, path: str | Path) -> GraphDataset:

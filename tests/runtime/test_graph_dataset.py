@@ -48,3 +48,21 @@ def test_bad_files_are_refused(tmp_path):
     np.savez(other, format=np.array("something"))
     with pytest.raises(ValueError, match="expected 'graphvpr-graphs'"):
         GraphDataset.load(other)
+
+
+def test_graphs_of_an_rgbd_only_dataset_come_from_the_segmenter(tiny_rgbd_world, tiny_segmenter, tmp_path):
+    from vpr.runtime.segmenter import Segmenter
+
+    cfg = GraphConfig(kmax=20)
+    with pytest.raises(ValueError, match="no label image; graphs need labels"):
+        build_graph_dataset(tiny_rgbd_world, tmp_path / "x.npz", cfg, workers=1, progress=False)
+    out = build_graph_dataset(
+        tiny_rgbd_world, tmp_path / "g.npz", cfg, workers=2, progress=False, segmenter=tiny_segmenter
+    )
+    gd, ds, seg = GraphDataset.load(out), open_dataset(tiny_rgbd_world), Segmenter(tiny_segmenter)
+    assert len(gd) == 32 and gd.labels == f"segmenter {seg.info.model_id}"
+    for i in (0, 13):
+        f = ds[i]
+        want = build_graph(seg.segment(f.rgb, f.depth), f.depth, f.intrinsics, cfg)
+        np.testing.assert_array_equal(gd[i].features, want.features)
+        np.testing.assert_array_equal(gd[i].edges, want.edges)
