@@ -41,6 +41,43 @@ KNOWN_MODEL_VERSIONS = (1,)
 _GRAPH_FIELDS = ("min_blob_area", "max_edge_distance", "ignore_labels", "no_depth", "xyz_scale")
 
 
+def open_session(path: Path, threads: int | None):
+    """An onnxruntime CPU session the way the runtime runs every model (the embedder, the segmenter):
+    ``threads`` intra-op threads (``None``: onnxruntime's default), one operator at a time, warnings
+    only, and denormal floats flushed to zero (GRU gates and exp() of very negative scores underflow
+    into them; they make x86 arithmetic many times slower: flushing took batch-1 embedding from 2.3 to
+    1.5 ms, bench/runtime.py; see this module's warning for what it does to the calling thread).
+    ``ValueError`` naming ``path`` for a file onnxruntime cannot read."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    if threads is not None:
+        opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.log_severity_level = 3
+    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
+    try:
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own exception types for unreadable files
+        raise ValueError(f"{path} is not a readable ONNX model: {exc}") from exc
+
+
+def read_metadata(session, path: Path) -> dict | None:
+    """The JSON document under ``METADATA_KEY`` in a session's model, or ``None`` if it has none;
+    ``ValueError`` naming ``path`` if it is not a JSON object."""
+    custom = session.get_modelmeta().custom_metadata_map
+    if METADATA_KEY not in custom:
+        return None
+    try:
+        meta = json.loads(custom[METADATA_KEY])
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} has unreadable graphvpr metadata: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: graphvpr metadata is not a JSON object")
+    return meta
+
+
 @dataclass(frozen=True)
 class ModelInfo:
     """What ``vpr-export`` wrote into the model file."""
@@ -98,33 +135,15 @@ class Embedder:
     """
 
     def __init__(self, model: str | Path, threads: int = 1) -> None:
-        import onnxruntime as ort
-
         path = Path(model)
         if not path.is_file():
             raise FileNotFoundError(f"model file not found: {path}")
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.log_severity_level = 3
-        # Denormal floats (GRU gates and exp() of very negative scores underflow into them) make x86
-        # arithmetic many times slower: flushing them to zero took batch-1 latency from 2.3 to 1.5 ms
-        # (bench/runtime.py). Values below 1.2e-38 are zero for any embedding purpose.
-        opts.add_session_config_entry("session.set_denormal_as_zero", "1")
-        try:
-            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types for unreadable files
-            raise ValueError(f"{path} is not a readable ONNX model: {exc}") from exc
-        custom = self.session.get_modelmeta().custom_metadata_map
-        if METADATA_KEY not in custom:
+        self.session = open_session(path, threads)
+        meta = read_metadata(self.session, path)
+        if meta is None:
             raise ValueError(f"{path} has no graphvpr metadata: export the model with vpr-export")
-        try:
-            meta = json.loads(custom[METADATA_KEY])
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path} has unreadable graphvpr metadata: {exc}") from exc
         self.path = path
         self.threads = threads
         self.info = ModelInfo.from_metadata(meta, str(path))

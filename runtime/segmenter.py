@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from vpr.runtime.classes import CLASS_IDS, CLASS_NAMES, NUM_CLASSES
-from vpr.runtime.embedder import METADATA_KEY
+from vpr.runtime.embedder import open_session, read_metadata
 
 SEGMENTER_FORMAT = "graphvpr-segmenter"
 SEGMENTER_FORMAT_VERSION = 1
@@ -586,7 +586,6 @@ class Segmenter:
     def __init__(
         self, model: str | Path, class_map: str | Path | Mapping | None = None, threads: int | None = None
     ) -> None:
-        import onnxruntime as ort
 
         path = Path(model)
         if not path.is_file():
@@ -594,21 +593,10 @@ class Segmenter:
         if threads is not None and not (isinstance(threads, int) and not isinstance(threads, bool) and threads >= 1):
             raise ValueError(f"threads must be None (onnxruntime's default) or an integer >= 1, got {threads!r}")
         mapping = load_class_map(class_map) if class_map is not None else None
-        opts = ort.SessionOptions()
-        if threads is not None:
-            opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.log_severity_level = 3
-        # As in the embedder: denormal floats make x86 arithmetic many times slower; flush them to zero.
-        opts.add_session_config_entry("session.set_denormal_as_zero", "1")
-        try:
-            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types for unreadable files
-            raise ValueError(f"{path} is not a readable ONNX model: {exc}") from exc
+        self.session = open_session(path, threads)
         self.path = path
         self.threads = threads
-        meta = self._metadata()
+        meta = read_metadata(self.session, path)
         inputs = [_Port.of(a) for a in self.session.get_inputs()]
         outputs = [_Port.of(a) for a in self.session.get_outputs()]
         if mapping is not None:
@@ -621,18 +609,6 @@ class Segmenter:
                 f"its outputs mean: write a class-map file for it and pass it as class_map ({DOCS})"
             )
         self._colour_luts = self._make_colour_luts()
-
-    def _metadata(self) -> dict | None:
-        custom = self.session.get_modelmeta().custom_metadata_map
-        if METADATA_KEY not in custom:
-            return None
-        try:
-            meta = json.loads(custom[METADATA_KEY])
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{self.path} has unreadable graphvpr metadata: {exc}") from exc
-        if not isinstance(meta, dict):
-            raise ValueError(f"{self.path}: graphvpr metadata is not a JSON object")
-        return meta
 
     def _make_colour_luts(self) -> dict[int, np.ndarray]:
         """Model channel -> 256-entry float32 table of ``(v * scale - mean) / std``, computed in float32
