@@ -47,7 +47,7 @@ from vpr.models.segnet import SEG_PRESETS, STRIDE, SegConfig, SegNet, count_macs
 from vpr.runtime import code_version
 from vpr.runtime.classes import CLASS_IDS, CLASS_NAMES, NUM_CLASSES, colorize
 from vpr.runtime.frame import Frame
-from vpr.runtime.readers import Dataset, open_dataset
+from vpr.runtime.readers import Dataset, open_frames
 from vpr.runtime.readers.cli import _values
 
 PROG = "vpr-train-seg"
@@ -826,20 +826,6 @@ def _batch(
 
 
 # ======================================================================== training
-def _select(
-    dataset: str | Path | Dataset,
-    conditions: Collection[str] | None,
-    cameras: Collection[str] | None,
-    sequences: Collection[str] | None,
-) -> Dataset:
-    ds = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)
-    if conditions is not None or cameras is not None or sequences is not None:
-        ds = ds.select(conditions=conditions, cameras=cameras, sequences=sequences)
-    if len(ds) == 0:
-        raise ValueError(f"no frames in {ds.root} match the filters")
-    return ds
-
-
 def train_segmenter(
     dataset: str | Path | Dataset,
     out: str | Path,
@@ -859,7 +845,7 @@ def train_segmenter(
     cfg = config or SegTrainConfig()
     t0 = time.perf_counter()
     out = Path(out)
-    ds = _select(dataset, conditions, cameras, sequences)
+    ds = open_frames(dataset, conditions, cameras, sequences)
     require_labels(ds)
     w, h = ds.records[0].size or (None, None)
     if w is not None and h is not None:

@@ -32,26 +32,12 @@ from vpr.runtime.embedder import Embedder
 from vpr.runtime.frame import Frame
 from vpr.runtime.metrics import pr_curve
 from vpr.runtime.placedb import DTYPES, PlaceDB
-from vpr.runtime.readers import Dataset, open_dataset
+from vpr.runtime.readers import Dataset, open_frames
 from vpr.runtime.readers.cli import _values
 from vpr.runtime.recognizer import LABEL_SOURCES, STAGES, Recognizer
 from vpr.runtime.segmenter import Segmenter
 
 PROG = "vpr-db"
-
-
-def _frames(
-    dataset: str | Path | Dataset,
-    conditions: Sequence[str] | None = None,
-    cameras: Sequence[str] | None = None,
-    sequences: Sequence[str] | None = None,
-) -> Dataset:
-    ds = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)
-    if conditions is not None or cameras is not None or sequences is not None:
-        ds = ds.select(conditions=conditions, cameras=cameras, sequences=sequences)
-    if len(ds) == 0:
-        raise ValueError(f"no frames in {ds.root} match the filters")
-    return ds
 
 
 def _entry_metadata(frame: Frame, segmenter: Segmenter | None, labels: str) -> dict:
@@ -110,7 +96,7 @@ def build_db(
     if out.exists() and not (append or force):
         raise ValueError(f"{out} exists: pass --append to add to it or --force to replace it")
     embedder = Embedder(model or default_model_path())
-    ds = _frames(dataset, conditions, cameras, sequences)
+    ds = open_frames(dataset, conditions, cameras, sequences)
     db = (
         PlaceDB.load(out, model_id=embedder.model_id)
         if append and out.exists()
@@ -149,7 +135,7 @@ def evaluate_db(
     embedder = Embedder(model or default_model_path())
     db_path = Path(db or default_db_path())
     places = PlaceDB.load(db_path, model_id=embedder.model_id)
-    ds = _frames(dataset, conditions, cameras, sequences)
+    ds = open_frames(dataset, conditions, cameras, sequences)
     seg = open_segmenter(ds, labels, segmenter, class_map)
     rec = Recognizer(embedder, places, k=max(ks), segmenter=seg, labels=labels)
     hits, top1, query_places = [], [], []

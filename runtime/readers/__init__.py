@@ -19,6 +19,7 @@ records on indexing, so the rest of the project never sees a source's encoding::
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +65,22 @@ def open_dataset(path: str | Path, **kw: Any) -> Dataset:
     return cls(Path(path), **kw)
 
 
+def open_frames(
+    dataset: str | Path | Dataset,
+    conditions: Collection[str] | None = None,
+    cameras: Collection[str] | None = None,
+    sequences: Collection[str] | None = None,
+) -> Dataset:
+    """``dataset`` (a folder, or a ``Dataset`` already open) with the filters applied (``None`` keeps
+    all; ``Dataset.select``); ``ValueError`` if no frame is left."""
+    ds = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)
+    if conditions is not None or cameras is not None or sequences is not None:
+        ds = ds.select(conditions=conditions, cameras=cameras, sequences=sequences)
+    if len(ds) == 0:
+        raise ValueError(f"no frames in {ds.root} match the filters")
+    return ds
+
+
 __all__ = [
     "AirsimDataset",
     "Dataset",
@@ -72,4 +89,5 @@ __all__ = [
     "SynthiaDataset",
     "detect_format",
     "open_dataset",
+    "open_frames",
 ]
