@@ -85,6 +85,23 @@ class CosineIndex:
         return cosine_similarity(np.asarray(query, np.float32), self.db)
 
 
+class DenseCosine:
+    """The search half of ``ImageDescriptor`` for dense unit-length float32 descriptors ranked by the
+    cosine: a base for such methods."""
+
+    metric = "cosine"
+
+    def similarity(self, query: np.ndarray, db: np.ndarray) -> np.ndarray:
+        return cosine_similarity(query, db)
+
+    def index(self, db: np.ndarray) -> CosineIndex:
+        return CosineIndex(db)
+
+    def descriptor_bytes(self, descriptors: np.ndarray) -> float:
+        """Dense float32: 4 bytes per dimension."""
+        return float(4 * descriptors.shape[1])
+
+
 def check_training_set(frames: Sequence[Frame], places: Sequence[int]) -> np.ndarray:
     """The place ids as an int64 array, after checking they match the frames (``ValueError`` if not)."""
     p = np.asarray(places)

@@ -60,7 +60,7 @@ from torch import nn
 from torch.nn import functional as F
 from tqdm import tqdm
 
-from vpr.baselines.base import CosineIndex, as_frames, check_training_set, cosine_similarity, rgb_of
+from vpr.baselines.base import DenseCosine, as_frames, check_training_set, rgb_of
 from vpr.runtime.frame import Frame
 
 CNN_FORMAT = "graphvpr-baseline-cnn"
@@ -327,11 +327,10 @@ def kmeans(x: torch.Tensor, k: int, gen: torch.Generator, iterations: int = 25) 
 T = TypeVar("T", bound="_CNNDescriptor")
 
 
-class _CNNDescriptor:
+class _CNNDescriptor(DenseCosine):
     """The shared part: fitting loop, description, checkpoints."""
 
     name: ClassVar[str]
-    metric = "cosine"
     config_class: ClassVar[type[CNNConfig]]
 
     def __init__(self, config: CNNConfig | None = None) -> None:
@@ -460,16 +459,6 @@ class _CNNDescriptor:
         """``[N, D]`` float32 unit descriptors (on the current torch thread count)."""
         frames = as_frames(frames)
         return self._describe_images(preprocess(frames, self.config.width, self.config.height))
-
-    def similarity(self, query: np.ndarray, db: np.ndarray) -> np.ndarray:
-        return cosine_similarity(query, db)
-
-    def index(self, db: np.ndarray) -> CosineIndex:
-        return CosineIndex(db)
-
-    def descriptor_bytes(self, descriptors: np.ndarray) -> float:
-        """Dense float32: 4 bytes per dimension."""
-        return float(4 * descriptors.shape[1])
 
     def save(self, path: str | Path) -> Path:
         net = self._net_or_raise()

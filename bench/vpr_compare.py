@@ -76,7 +76,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from vpr.baselines.base import CosineIndex, ImageDescriptor, cosine_similarity
+from vpr.baselines.base import DenseCosine, ImageDescriptor
 from vpr.baselines.bow import BagOfWords, BoWConfig
 from vpr.runtime.frame import Frame
 from vpr.runtime.metrics import PRCurve, evaluate_retrieval
@@ -251,11 +251,9 @@ def first_places(ds: Dataset, rows: list[int], places: set[int] | None) -> list[
 # ------------------------------------------------------------------------------------------ ours
 
 
-class GraphMethod:
+class GraphMethod(DenseCosine):
     """The graph model through the lean runtime, as an ``ImageDescriptor`` (nothing to fit). Labels
     are the frame's own (ground truth) or, with a segmenter, the segmenter's."""
-
-    metric = "cosine"
 
     def __init__(self, model: Path, segmenter: str | Path | object | None = None) -> None:
         """``segmenter``: an ONNX segmenter file (``vpr.runtime.segmenter.Segmenter``, one thread) or an
@@ -299,15 +297,6 @@ class GraphMethod:
         cfg = self.embedder.graph_config
         graphs = [build_graph(self.labels(f), f.depth, f.intrinsics, cfg) for f in frames]
         return self.embedder.embed(graphs)
-
-    def similarity(self, query: np.ndarray, db: np.ndarray) -> np.ndarray:
-        return cosine_similarity(query, db)
-
-    def index(self, db: np.ndarray) -> CosineIndex:
-        return CosineIndex(db)
-
-    def descriptor_bytes(self, descriptors: np.ndarray) -> float:
-        return float(4 * descriptors.shape[1])
 
     def info(self) -> dict:
         raw = self.embedder.info.raw
