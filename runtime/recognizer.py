@@ -125,10 +125,6 @@ class Recognizer:
             raise ValueError(f"the frame has no semantic labels {why}; send labels with the frame")
         return self.segmenter.segment(frame.rgb, frame.depth), "segmenter"
 
-    def graph(self, frame: Frame) -> SceneGraph:
-        """The frame's scene graph, built with the model's graph config."""
-        return build_graph(self.labels(frame)[0], frame.depth, frame.intrinsics, self.embedder.graph_config)
-
     def scores(self, similarity: np.ndarray) -> np.ndarray:
         """Calibrated match scores of similarities."""
         s = np.asarray(similarity, np.float64)
