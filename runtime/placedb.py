@@ -12,8 +12,13 @@ rows, ``db.places[rows]`` looks them up); rows shift when entries are removed. A
 assigned once, monotonically, and never reused, not after ``remove`` and not after ``save``/``load``
 (the file stores the next id). Rows are always in ascending entry-id order.
 
+Scene structure: an entry may keep the blobs of its frame's graph (``vpr.runtime.verify.Structure``:
+class, 3-D centre in the camera frame, pixel area and box of each node), which geometric verification
+checks a query against. Entries enrolled without it (and every entry of a version-1 file) are
+*unverifiable*: they are still found by embedding, and ``Recognizer`` reports them as such.
+
 File format (``save``/``load``): an uncompressed ``.npz`` without pickles, ``format="graphvpr-places"``,
-``format_version=1``:
+``format_version=2`` (version 1, the same without the ``struct_*`` arrays, still loads):
 
     format, model_id, dtype   0-d unicode arrays
     format_version, dim, next_id   0-d int64
@@ -23,6 +28,10 @@ File format (``save``/``load``): an uncompressed ``.npz`` without pickles, ``for
     pose_rows     [M] int64, the rows that have a pose, strictly increasing
     poses         [M, 4, 4] float64 camera-to-world
     metadata_json [bytes] uint8, the UTF-8 JSON list of the N metadata dicts
+    struct_counts [N] int32, each entry's number of blobs; -1 for an entry without structure
+    struct_image_size [N, 2] int32, (width, height) of each entry's frame (0 without structure)
+    struct_labels [T] uint8, struct_xyz [T, 3] float32 (NaN: no depth), struct_areas [T] int32,
+    struct_boxes [T, 4] int16: the T = sum of the non-negative counts blobs, entry after entry
 
 Not thread-safe: guard a database shared between threads with a lock.
 """
@@ -32,6 +41,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -43,9 +53,12 @@ from typing import Any
 
 import numpy as np
 
+from vpr.runtime.verify import Structure
+
 FORMAT_NAME = "graphvpr-places"
-FORMAT_VERSION = 1
-SUPPORTED_VERSIONS = (1,)
+FORMAT_VERSION = 2
+SUPPORTED_VERSIONS = (1, 2)
+STRUCT_KEYS = ("struct_counts", "struct_image_size", "struct_labels", "struct_xyz", "struct_areas", "struct_boxes")
 DTYPES = ("float32", "float16")
 
 # query_batch scores queries in blocks so the [block, N] score matrix stays below this many floats (64 MB).
@@ -109,6 +122,7 @@ class PlaceDB:
         self._ids = np.empty(0, dtype=np.int64)
         self._poses = np.empty((0, 4, 4), dtype=np.float64)  # NaN where an entry has no pose
         self._meta: list[dict] = []
+        self._struct: list[Structure | None] = []
         # float16 storage only: a float32 copy of _emb searched by queries, made on the first query and then
         # kept up to date by add (dropped by remove). Converting float16 on every query instead (chunked) was
         # 5x slower than searching the cached copy (100k x 256: 32 ms vs 6.5 ms on one core), at the price
@@ -180,6 +194,15 @@ class PlaceDB:
         return list(self._meta)
 
     @property
+    def has_structure(self) -> np.ndarray:
+        """[N] bool: which rows keep scene structure (can be verified)."""
+        return np.array([s is not None for s in self._struct], dtype=bool)
+
+    def structures(self, rows: Any) -> list[Structure | None]:
+        """The scene structure of each of ``rows`` (None where an entry has none)."""
+        return [self._struct[i] for i in self._check_rows(rows)]
+
+    @property
     def next_id(self) -> int:
         """The entry id the next added entry gets."""
         return self._next_id
@@ -226,6 +249,23 @@ class PlaceDB:
             metadata=copy.deepcopy(self._meta[r]),
         )
 
+    def place_at(self, position: Any) -> tuple[int, int, float] | None:
+        """The map at a world position: ``(row, place, margin_m)`` of the entry whose camera was nearest to
+        ``position`` [3], with ``margin_m`` the distance to the nearest entry of another place minus the
+        distance to that entry (inf if the database holds one place); None if no entry has a pose."""
+        p = _as_float_array(position, "position")
+        if p.shape != (3,) or not np.isfinite(p).all():
+            raise ValueError(f"position must be 3 finite numbers, got {p.shape}")
+        rows = np.flatnonzero(self.has_pose)
+        if not len(rows):
+            return None
+        d = np.linalg.norm(self._poses[rows, :3, 3] - p, axis=1)
+        i = int(np.argmin(d))
+        place = int(self._places[rows[i]])
+        other = d[self._places[rows] != place]
+        margin = float(other.min() - d[i]) if len(other) else math.inf
+        return int(rows[i]), place, margin
+
     # ------------------------------------------------------------------ add / remove
 
     def add(
@@ -234,6 +274,7 @@ class PlaceDB:
         places: Any,
         poses: Any = None,
         metadata: Sequence[dict] | None = None,
+        structures: Sequence[Structure | None] | None = None,
     ) -> np.ndarray:
         """Enrol entries; returns their new entry ids ([N] int64).
 
@@ -244,6 +285,7 @@ class PlaceDB:
                 each a 4x4 pose or None.
             metadata: None or N JSON-serialisable dicts. They are stored as their JSON round trip (a copy:
                 tuples become lists, non-string keys strings), so they come back from a file unchanged.
+            structures: None or N items, each a ``Structure`` (what verification checks) or None.
 
         Raises:
             ValueError: if any input is invalid; the database is then unchanged.
@@ -269,6 +311,12 @@ class PlaceDB:
 
         pose_arr = self._check_poses(poses, n, single)
         meta = self._check_metadata(metadata, n)
+        if structures is None:
+            structs: list[Structure | None] = [None] * n
+        else:
+            structs = list(structures)
+            if len(structs) != n or not all(x is None or isinstance(x, Structure) for x in structs):
+                raise ValueError(f"structures must be {n} items, each a Structure or None")
 
         # All validated: now change the database.
         self._reserve(self._n + n)
@@ -281,6 +329,7 @@ class PlaceDB:
         self._ids[a:b] = ids
         self._poses[a:b] = pose_arr
         self._meta.extend(meta)
+        self._struct.extend(structs)
         self._n = b
         self._next_id += n
         return ids
@@ -307,6 +356,7 @@ class PlaceDB:
         self._ids = self._ids[keep]
         self._poses = self._poses[keep]
         self._meta = [self._meta[i] for i in keep]
+        self._struct = [self._struct[i] for i in keep]
         self._search32 = None
         self._n = len(keep)
         return removed
@@ -379,6 +429,7 @@ class PlaceDB:
             "poses": self._poses[:n][has_pose],
             "metadata_json": np.frombuffer(json.dumps(self._meta).encode("utf-8"), dtype=np.uint8),
             "next_id": np.array(self._next_id, dtype=np.int64),
+            **_pack_structures(self._struct),
         }
         assert all(a.dtype.kind in "biufU" for a in arrays.values()), "np.savez must not need pickles"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -458,8 +509,8 @@ class PlaceDB:
 
     def summary(self) -> dict[str, Any]:
         """Counts for a status line: entries, distinct places, dim, dtype, model_id, entries per place
-        (min and max, 0 when empty), entries with a pose, next id, and the file (path and size in bytes,
-        None unless loaded or saved)."""
+        (min and max, 0 when empty), entries with a pose and with scene structure, next id, and the file
+        (path and size in bytes, None unless loaded or saved)."""
         _, counts = np.unique(self._places[: self._n], return_counts=True)
         return {
             "entries": self._n,
@@ -470,6 +521,7 @@ class PlaceDB:
             "entries_per_place_min": int(counts.min()) if len(counts) else 0,
             "entries_per_place_max": int(counts.max()) if len(counts) else 0,
             "with_pose": int(self.has_pose.sum()),
+            "with_structure": int(self.has_structure.sum()),
             "next_id": self._next_id,
             "file": str(self._path) if self._path is not None else None,
             "file_bytes": self._file_bytes,
@@ -609,8 +661,61 @@ class PlaceDB:
         self._ids = ids
         self._poses = full_poses
         self._meta = meta
+        self._struct = _unpack_structures(a, n, path) if int(a["format_version"]) >= 2 else [None] * n
         self._n = n
         self._next_id = next_id
+
+
+def _pack_structures(structs: list[Structure | None]) -> dict[str, np.ndarray]:
+    """The ``struct_*`` arrays of the file format (module docstring)."""
+    have = [s for s in structs if s is not None]
+    return {
+        "struct_counts": np.array([-1 if s is None else s.num_nodes for s in structs], dtype=np.int32),
+        "struct_image_size": np.array([(0, 0) if s is None else s.image_size for s in structs], np.int32).reshape(
+            -1, 2
+        ),
+        "struct_labels": np.concatenate([s.labels for s in have] or [np.zeros(0, np.uint8)]).astype(np.uint8),
+        "struct_xyz": np.concatenate([s.xyz for s in have] or [np.zeros((0, 3), np.float32)]).astype(np.float32),
+        "struct_areas": np.concatenate([s.areas for s in have] or [np.zeros(0, np.int32)]).astype(np.int32),
+        "struct_boxes": np.concatenate([s.boxes for s in have] or [np.zeros((0, 4), np.int16)]).astype(np.int16),
+    }
+
+
+def _unpack_structures(a: dict[str, np.ndarray], n: int, path: Path) -> list[Structure | None]:
+    """The entries' structures from a file's ``struct_*`` arrays, checked for consistency."""
+    missing = [key for key in STRUCT_KEYS if key not in a]
+    if missing:
+        raise ValueError(f"{path} is missing arrays: {', '.join(missing)}")
+    counts, size = a["struct_counts"], a["struct_image_size"]
+    lab, xyz, areas, boxes = a["struct_labels"], a["struct_xyz"], a["struct_areas"], a["struct_boxes"]
+    if counts.dtype != np.int32 or counts.shape != (n,) or (n and counts.min() < -1):
+        raise ValueError(f"{path} is inconsistent: struct_counts must be [{n}] int32 >= -1")
+    if size.dtype != np.int32 or size.shape != (n, 2):
+        raise ValueError(f"{path} is inconsistent: struct_image_size must be [{n}, 2] int32")
+    t = int(np.maximum(counts, 0).sum())
+    expect = {
+        "struct_labels": (lab, np.uint8, (t,)),
+        "struct_xyz": (xyz, np.float32, (t, 3)),
+        "struct_areas": (areas, np.int32, (t,)),
+        "struct_boxes": (boxes, np.int16, (t, 4)),
+    }
+    for key, (arr, dt, shape) in expect.items():
+        if arr.dtype != dt or arr.shape != shape:
+            raise ValueError(
+                f"{path} is inconsistent: {key} is {arr.dtype} {arr.shape}, expected {np.dtype(dt)} {list(shape)}"
+            )
+    if np.isinf(xyz).any():
+        raise ValueError(f"{path} is inconsistent: struct_xyz holds inf")
+    out: list[Structure | None] = []
+    start = 0
+    for i, c in enumerate(counts.tolist()):
+        if c < 0:
+            out.append(None)
+            continue
+        sl = slice(start, start + c)
+        out.append(Structure(lab[sl], xyz[sl], areas[sl], boxes[sl], (int(size[i, 0]), int(size[i, 1]))))
+        start += c
+    return out
 
 
 def _top_k(mat: np.ndarray, scores: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

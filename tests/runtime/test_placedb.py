@@ -485,3 +485,104 @@ def test_match_row_out_of_range():
     assert db.match(2, 0.5).distance == pytest.approx(0.5)
     with pytest.raises(IndexError, match="row 4 out of range"):
         db.match(4, 0.5)
+
+
+# ---------------------------------------------------------------------- scene structure (format version 2)
+
+
+def _structure(rng: np.random.Generator, n: int):
+    from vpr.runtime.verify import Structure
+
+    xyz = rng.normal(0, 5, (n, 3)).astype(np.float32)
+    xyz[::3] = np.nan  # blobs without depth are kept as they are
+    boxes = rng.integers(0, 300, (n, 4)).astype(np.int16)
+    return Structure(
+        rng.integers(0, 18, n).astype(np.uint8), xyz, rng.integers(20, 900, n).astype(np.int32), boxes, (320, 240)
+    )
+
+
+def test_structures_round_trip_and_follow_removes(tmp_path):
+    rng = np.random.default_rng(0)
+    db = PlaceDB(D, "gin-test")
+    structs = [_structure(rng, n) for n in (5, 0, 12)]
+    db.add(rng.standard_normal((3, D)), [0, 1, 2], structures=[structs[0], None, structs[1]])
+    db.add(rng.standard_normal(D), 3, structures=[structs[2]])
+    assert db.has_structure.tolist() == [True, False, True, True]
+    loaded = PlaceDB.load(db.save(tmp_path / "p.npz"))
+    assert loaded.has_structure.tolist() == [True, False, True, True]
+    assert loaded.summary()["with_structure"] == 3
+    for got, want in zip(loaded.structures([0, 2, 3]), [structs[0], structs[1], structs[2]], strict=True):
+        for key in ("labels", "xyz", "areas", "boxes"):
+            np.testing.assert_array_equal(getattr(got, key), getattr(want, key))
+        assert got.image_size == want.image_size
+    assert loaded.structures([1]) == [None]
+    loaded.remove(entry_ids=[0])
+    (first,) = loaded.structures([0])
+    assert first is None and loaded.structures([2])[0].num_nodes == 12
+
+
+def test_a_version_1_file_loads_without_structure(tmp_path):
+    """A database written before scene structure existed: every entry is found by embedding and none
+    can be verified (Recognizer reports them as unverifiable)."""
+    db, _ = make_db(8)
+    path = db.save(tmp_path / "v2.npz")
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files if not k.startswith("struct_")}
+    arrays["format_version"] = np.array(1, dtype=np.int64)
+    old = tmp_path / "v1.npz"
+    np.savez(old, **arrays)
+    loaded = PlaceDB.load(old)
+    assert len(loaded) == 8 and not loaded.has_structure.any()
+    assert loaded.structures([0, 7]) == [None, None]
+    resaved = PlaceDB.load(loaded.save(tmp_path / "again.npz"))  # written as version 2
+    with np.load(tmp_path / "again.npz") as f:
+        assert int(f["format_version"]) == placedb.FORMAT_VERSION == 2
+    assert not resaved.has_structure.any()
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("struct_counts", np.array([3, 3, 3], np.int32), "struct_counts"),
+        ("struct_xyz", np.zeros((2, 3), np.float32), "struct_xyz"),
+        ("struct_labels", np.zeros(9, np.int64), "struct_labels"),
+    ],
+)
+def test_inconsistent_structure_is_refused(tmp_path, key, value, message):
+    rng = np.random.default_rng(1)
+    db = PlaceDB(D, "gin-test")
+    db.add(rng.standard_normal((2, D)), [0, 1], structures=[_structure(rng, 4), _structure(rng, 5)])
+    path = db.save(tmp_path / "p.npz")
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays[key] = value
+    np.savez(path, **arrays)
+    with pytest.raises(ValueError, match=message):
+        PlaceDB.load(path)
+    del arrays[key]
+    np.savez(path, **arrays)
+    with pytest.raises(ValueError, match="missing arrays"):
+        PlaceDB.load(path)
+
+
+def test_structures_must_be_structures():
+    db = PlaceDB(D, "gin-test")
+    with pytest.raises(ValueError, match="structures must be 2 items"):
+        db.add(np.ones((2, D)), [0, 1], structures=[None])
+    with pytest.raises(ValueError, match="structures"):
+        db.add(np.ones((1, D)), [0], structures=["graph"])
+    assert len(db) == 0
+
+
+def test_place_at_finds_the_nearest_entry_and_the_border():
+    db = PlaceDB(D, "gin-test")
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[:, 0, 3] = [0.0, 1.0, 2.0, 3.0]  # entries 1 m apart on a line; places 0, 0, 1, 1
+    db.add(np.eye(D)[:4], [0, 0, 1, 1], poses)
+    row, place, margin = db.place_at([1.3, 0.0, 0.0])
+    assert (row, place) == (1, 0) and margin == pytest.approx(0.7 - 0.3)
+    row, place, margin = db.place_at([2.9, 0.5, 0.0])
+    assert (row, place) == (3, 1) and margin > 0
+    assert PlaceDB(D, "x").place_at([0, 0, 0]) is None
+    with pytest.raises(ValueError, match="position"):
+        db.place_at([0, 0])
