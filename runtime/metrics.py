@@ -49,6 +49,10 @@ class PRCurve:
     auc: float
     recall_at_100_precision: float
 
+    def recall_at_precision(self, p: float) -> float:
+        """The largest recall at a threshold whose precision is at least ``p``."""
+        return float(self.recall[self.precision >= p].max())
+
 
 def pr_curve(top1_score: np.ndarray, top1_correct: np.ndarray, has_match: np.ndarray) -> PRCurve:
     """VPR-Bench precision-recall from each query's top-1 score and correctness (see module docstring)."""
@@ -84,29 +88,40 @@ def evaluate_retrieval(
     return out, curve
 
 
-def fit_match_calibration(similarity: np.ndarray, correct: np.ndarray, iterations: int = 50) -> tuple[float, float]:
-    """Platt scaling of top-1 match scores: ``a, b`` such that ``match_probability(s, a, b) =
-    1 / (1 + exp(-(a s + b)))`` estimates P(the top-1 match is the right place | similarity s).
-
-    Fitted by Newton's method on the log-likelihood, with Platt's smoothed targets so that a set where
-    every match is right (or wrong) still gives finite parameters."""
-    s = np.asarray(similarity, np.float64).ravel()
+def fit_logistic(x: np.ndarray, correct: np.ndarray, l2: float = 0.0, iterations: int = 50) -> np.ndarray:
+    """Logistic regression by Newton's method: weights ``w`` [F] such that ``1 / (1 + exp(-(x @ w)))``
+    estimates P(correct | x) for the rows of ``x`` [N, F] (include a column of ones for a bias). Platt's
+    smoothed targets keep the weights finite where every example is right (or wrong); ``l2`` adds a ridge
+    penalty (not on a bias: give the features as they are)."""
+    x = np.asarray(x, np.float64)
     y = np.asarray(correct, bool).ravel()
-    if s.shape != y.shape or len(s) < 2 or not np.all(np.isfinite(s)):
-        raise ValueError(f"calibration needs >= 2 finite similarities with one label each, got {s.shape}, {y.shape}")
+    if x.ndim != 2 or len(x) != len(y) or len(y) < 2 or not np.all(np.isfinite(x)):
+        raise ValueError(f"a logistic fit needs >= 2 finite rows with one label each, got {x.shape}, {y.shape}")
     pos, neg = int(y.sum()), int((~y).sum())
     t = np.where(y, (pos + 1.0) / (pos + 2.0), 1.0 / (neg + 2.0))
-    x = np.stack([s, np.ones_like(s)], axis=1)
-    w = np.zeros(2)
+    w = np.zeros(x.shape[1])
+    ridge = l2 * np.eye(x.shape[1])
     for _ in range(iterations):
         p = 1.0 / (1.0 + np.exp(-(x @ w)))
-        grad = x.T @ (p - t)
-        hess = x.T @ (x * (p * (1.0 - p))[:, None]) + 1e-9 * np.eye(2)
+        grad = x.T @ (p - t) + ridge @ w
+        hess = x.T @ (x * (p * (1.0 - p))[:, None]) + ridge + 1e-9 * np.eye(x.shape[1])
         step = np.linalg.solve(hess, grad)
         w -= step
         if np.abs(step).max() < 1e-10:
             break
-    return float(w[0]), float(w[1])
+    return w
+
+
+def fit_match_calibration(similarity: np.ndarray, correct: np.ndarray, iterations: int = 50) -> tuple[float, float]:
+    """Platt scaling of top-1 match scores: ``a, b`` such that ``match_probability(s, a, b) =
+    1 / (1 + exp(-(a s + b)))`` estimates P(the top-1 match is the right place | similarity s)
+    (``fit_logistic`` on the similarity and a bias)."""
+    s = np.asarray(similarity, np.float64).ravel()
+    y = np.asarray(correct, bool).ravel()
+    if s.shape != y.shape or len(s) < 2 or not np.all(np.isfinite(s)):
+        raise ValueError(f"calibration needs >= 2 finite similarities with one label each, got {s.shape}, {y.shape}")
+    a, b = fit_logistic(np.stack([s, np.ones_like(s)], axis=1), y, iterations=iterations)
+    return float(a), float(b)
 
 
 def match_probability(similarity: np.ndarray | float, a: float, b: float) -> np.ndarray:

@@ -1,0 +1,247 @@
+"""How sure a recognition is: a calibrated confidence from geometric support, and streams of frames.
+
+**Per frame.** After geometric verification (``vpr.runtime.verify``) re-ranks the candidates, the best
+one's confidence is a logistic model of ``FRAME_FEATURES``:
+
+- ``similarity``: its embedding similarity; ``support``: its geometric support (inlier weight);
+  ``log_inliers``: ``log(1 + inliers)``; ``verified``: 1 if it passed the geometric check;
+- ``rival``: the ranking key (``support + similarity_weight * similarity``) of the best candidate
+  *elsewhere*: one whose estimated query position is more than ``rival_m`` from the best one's (or, without
+  poses, one of another place). Two far-apart places that both explain the query make it ambiguous, the
+  ratio test of local-feature matching applied to places;
+- ``place_margin_m``: how far the query's estimated position is from the border of its place: the distance
+  to the nearest map entry of another place minus that to the nearest entry of the recognised place,
+  clipped to ``[0, MARGIN_CLIP_M]`` (0 without poses, the cautious value). A query 20 cm from a place
+  border is found in the right spot but may carry the neighbour's label.
+
+**Streams.** A robot sends consecutive frames. A stream remembers its last ``history`` answers; an
+estimate *agrees* with an earlier one when their world positions are within ``gate_m + step_m * lag``
+(``lag`` frames apart), or, without poses, when they name the same place. Two uses:
+
+- a *prior* on the ranking: each candidate that agrees with an earlier answer the stream was sure of
+  (confidence above one half) gains ``bonus * confidence`` of that answer, the best such, on its ranking
+  key, so that a frame whose best-looking candidate is an aliased place elsewhere keeps to the robot's
+  track (a filter over place hypotheses, in its simplest form);
+- the stream confidence, a logistic model of ``STREAM_FEATURES``: the frame's confidence (as a logit),
+  the number of agreeing earlier frames and the best agreeing one's logit. A wrong place rarely agrees
+  with the frames before it; a right one usually does.
+
+The weights are fitted on validation data (``vpr-calibrate``) and stored in the model's metadata under
+``verification`` (``docs/graph-contract.md``); a model without them reports no confidence (None).
+
+Imports numpy only.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FRAME_FEATURES = ("bias", "similarity", "support", "log_inliers", "verified", "rival", "place_margin_m")
+STREAM_FEATURES = ("bias", "frame_logit", "agreeing", "agreeing_logit")
+MARGIN_CLIP_M = 3.0
+_LOGIT_CLIP = 12.0
+
+
+def _sigmoid(z: float) -> float:
+    return 1.0 / (1.0 + math.exp(-max(-50.0, min(50.0, z))))
+
+
+def logit(p: float) -> float:
+    """``log(p / (1 - p))``, clipped to +-12 so that certainties stay finite features."""
+    p = min(max(p, 1e-12), 1.0 - 1e-12)
+    return max(-_LOGIT_CLIP, min(_LOGIT_CLIP, math.log(p / (1.0 - p))))
+
+
+@dataclass(frozen=True)
+class ConfidenceModel:
+    """Logistic weights over ``FRAME_FEATURES`` and ``STREAM_FEATURES`` (module docstring)."""
+
+    frame: tuple[float, ...]
+    stream: tuple[float, ...] | None = None
+    rival_m: float = 5.0
+
+    def __post_init__(self) -> None:
+        if len(self.frame) != len(FRAME_FEATURES):
+            raise ValueError(f"frame weights must be {len(FRAME_FEATURES)} numbers ({', '.join(FRAME_FEATURES)})")
+        if self.stream is not None and len(self.stream) != len(STREAM_FEATURES):
+            raise ValueError(f"stream weights must be {len(STREAM_FEATURES)} numbers ({', '.join(STREAM_FEATURES)})")
+        if not all(math.isfinite(w) for w in (*self.frame, *(self.stream or ()))):
+            raise ValueError("confidence weights must be finite")
+
+    def frame_confidence(self, x: dict[str, float]) -> float:
+        return _sigmoid(sum(w * x[f] for w, f in zip(self.frame, FRAME_FEATURES, strict=True)))
+
+    def stream_confidence(self, x: dict[str, float]) -> float | None:
+        if self.stream is None:
+            return None
+        return _sigmoid(sum(w * x[f] for w, f in zip(self.stream, STREAM_FEATURES, strict=True)))
+
+    def to_json(self) -> dict:
+        return {
+            "frame_features": list(FRAME_FEATURES),
+            "frame": list(self.frame),
+            "stream_features": list(STREAM_FEATURES),
+            "stream": None if self.stream is None else list(self.stream),
+            "rival_m": self.rival_m,
+        }
+
+    @classmethod
+    def from_json(cls, obj: dict) -> ConfidenceModel:
+        if list(obj.get("frame_features", [])) != list(FRAME_FEATURES):
+            raise ValueError(
+                f"the model's confidence uses features {obj.get('frame_features')}, this runtime "
+                f"{list(FRAME_FEATURES)}: run vpr-calibrate again"
+            )
+        stream = obj.get("stream")
+        if stream is not None and list(obj.get("stream_features", [])) != list(STREAM_FEATURES):
+            raise ValueError("the model's stream confidence uses other features: run vpr-calibrate again")
+        return cls(
+            frame=tuple(float(w) for w in obj["frame"]),
+            stream=None if stream is None else tuple(float(w) for w in stream),
+            rival_m=float(obj.get("rival_m", 5.0)),
+        )
+
+
+class StreamLimitError(ValueError):
+    """A new stream was named while ``max_streams`` streams are live (none expired)."""
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """Bounds and gates of per-stream state (module docstring)."""
+
+    max_streams: int = 256  # live streams at most; a new one beyond this is refused until one expires
+    max_name_length: int = 64
+    ttl_s: float = 60.0  # a stream not heard from for this long starts afresh
+    history: int = 4
+    gate_m: float = 3.0
+    step_m: float = 2.0  # how far the camera may move per frame
+    bonus: float = 2.0  # added to the ranking key of a candidate that agrees with a confident earlier answer
+
+    def __post_init__(self) -> None:
+        if self.max_streams < 1 or self.max_name_length < 1 or self.history < 1:
+            raise ValueError("max_streams, max_name_length and history must be at least 1")
+        if not (self.ttl_s > 0 and self.gate_m >= 0 and self.step_m >= 0):
+            raise ValueError("ttl_s must be positive, gate_m and step_m non-negative")
+
+
+@dataclass
+class _Answer:
+    frame: int
+    position: np.ndarray | None
+    place: int
+    logit: float
+
+
+@dataclass
+class _Stream:
+    seen: float
+    frames: int = 0
+    answers: deque = field(default_factory=deque)
+
+
+class Streams:
+    """Per-stream memory of recent answers, bounded in number and expiring; thread-safe. Each stream keeps
+    ``history`` answers; a stream not heard from for ``ttl_s`` is forgotten; a new stream beyond
+    ``max_streams`` live ones raises ``StreamLimitError``.
+
+    Args:
+        config: the bounds and gates.
+        clock: seconds (``time.monotonic``; a test passes its own).
+    """
+
+    def __init__(self, config: StreamConfig | None = None, clock=time.monotonic) -> None:
+        self.config = config or StreamConfig()
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._streams: OrderedDict[str, _Stream] = OrderedDict()
+
+    def __len__(self) -> int:
+        with self._lock:
+            self._expire(self._clock())
+            return len(self._streams)
+
+    def check_name(self, name: str) -> str:
+        """``name`` if it is a valid stream name that can be observed now, else ValueError saying why
+        (``StreamLimitError`` for a new stream beyond ``max_streams``)."""
+        if not isinstance(name, str) or not name:
+            raise ValueError("stream must be a non-empty string")
+        if len(name) > self.config.max_name_length:
+            raise ValueError(f"stream name is {len(name)} characters; at most {self.config.max_name_length}")
+        with self._lock:
+            self._expire(self._clock())
+            if name not in self._streams and len(self._streams) >= self.config.max_streams:
+                raise StreamLimitError(self._full())
+        return name
+
+    def _full(self) -> str:
+        return (
+            f"{len(self._streams)} streams are live, the most this recogniser keeps; reuse a stream name or "
+            f"wait {self.config.ttl_s:g} s for an idle one to expire"
+        )
+
+    def prior(self, name: str, positions: list[np.ndarray | None], places: list[int]) -> np.ndarray:
+        """The ranking bonus (module docstring) of candidates at estimated ``positions`` (None where a
+        candidate has no estimate) and of ``places``, from stream ``name``'s earlier answers; zeros for a new
+        or expired stream."""
+        cfg = self.config
+        bonus = np.zeros(len(places))
+        with self._lock:
+            self._expire(self._clock())
+            s = self._streams.get(name)
+            answers = [] if s is None else [(s.frames - a.frame, a) for a in s.answers if a.logit > 0]
+        for lag, a in answers:
+            weight = cfg.bonus * _sigmoid(a.logit)
+            for i, (p, place) in enumerate(zip(positions, places, strict=True)):
+                if p is not None and a.position is not None:
+                    ok = float(np.linalg.norm(p - a.position)) <= cfg.gate_m + cfg.step_m * lag
+                else:
+                    ok = place == a.place
+                if ok:
+                    bonus[i] = max(bonus[i], weight)
+        return bonus
+
+    def observe(self, name: str, position: np.ndarray | None, place: int, frame_logit: float) -> dict[str, float]:
+        """Record this frame's answer in stream ``name`` and return the stream features (``STREAM_FEATURES``
+        but the bias) comparing it with the stream's earlier answers."""
+        if not isinstance(name, str) or not name or len(name) > self.config.max_name_length:
+            self.check_name(name)  # raises, saying why
+        cfg = self.config
+        with self._lock:
+            now = self._clock()
+            self._expire(now)
+            s = self._streams.get(name)
+            if s is None:
+                if len(self._streams) >= cfg.max_streams:
+                    raise StreamLimitError(self._full())
+                s = _Stream(seen=now, answers=deque(maxlen=cfg.history))
+                self._streams[name] = s
+            else:
+                self._streams.move_to_end(name)
+            agreeing, best = 0, -_LOGIT_CLIP
+            for a in s.answers:
+                lag = s.frames - a.frame
+                if position is not None and a.position is not None:
+                    ok = float(np.linalg.norm(position - a.position)) <= cfg.gate_m + cfg.step_m * lag
+                else:
+                    ok = a.place == place
+                if ok:
+                    agreeing += 1
+                    best = max(best, a.logit)
+            s.answers.append(_Answer(s.frames, None if position is None else np.array(position), place, frame_logit))
+            s.frames += 1
+            s.seen = now
+        return {"frame_logit": frame_logit, "agreeing": float(agreeing), "agreeing_logit": best if agreeing else 0.0}
+
+    def _expire(self, now: float) -> None:
+        while self._streams:
+            name, s = next(iter(self._streams.items()))
+            if now - s.seen <= self.config.ttl_s:
+                break
+            del self._streams[name]
