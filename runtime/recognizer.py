@@ -16,6 +16,17 @@ from a Platt fit of top-1 correctness against similarity that ``vpr-export --gra
 model (``metrics.fit_match_calibration``). A model exported without it gives ``(1 + similarity) / 2``
 and ``Recognition.calibrated`` is False.
 
+**Verification** (on by default; ``verify=None`` turns it off): the ``verify_k`` nearest entries are checked
+against the query's 3-D blob structure (``vpr.runtime.verify``) and re-ranked by ``support +
+similarity_weight * similarity``. The result says whether the best one is ``verified`` (or why not), its
+inliers, the query camera's pose in the matched entry's camera frame (``relative_pose``) and, where the
+entry has a world pose, in the world (``pose``). With a pose and a map with poses, the recognised
+``place`` is that of the map entry nearest to the query's estimated position (``place_from="pose"``):
+a query near a place border is then named by where it is, not by which neighbour it resembles most;
+otherwise it is the best match's (``"match"``). ``confidence`` is the calibrated probability that
+``place`` is right (``vpr.runtime.confidence``; None for a model without the calibration), stream-aware
+when the frame names a ``stream``.
+
 Imports numpy, OpenCV and onnxruntime only (through the graph builder, the segmenter and the embedder).
 """
 
@@ -28,14 +39,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vpr.runtime.confidence import MARGIN_CLIP_M, ConfidenceModel, Streams, logit
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.frame import Frame
 from vpr.runtime.graph import SceneGraph, build_graph
 from vpr.runtime.metrics import match_probability
 from vpr.runtime.placedb import Match, PlaceDB
 from vpr.runtime.segmenter import Segmenter
+from vpr.runtime.verify import Structure, Verification, VerifyConfig, verify
 
-STAGES = ("segment", "graph", "embed", "query")  # "segment" is 0 for a frame that brings its labels
+# "segment" is 0 for a frame that brings its labels, "verify" 0 with verification off
+STAGES = ("segment", "graph", "embed", "query", "verify")
 LABEL_SOURCES = ("auto", "frame", "segmenter")
 
 
@@ -51,9 +65,40 @@ class Recognition:
     dropped: int  # blobs left out to fit kmax
     labels_from: str  # "frame" (its own label image) or "segmenter"
     embedding: np.ndarray = field(repr=False)
+    # Verification (module docstring); with verification off: verified False, reason "off".
+    verifications: list[Verification] | None = None  # one per match, or None when off
+    verified: bool = False
+    reason: str | None = None  # why the best match is not verified (``verify.REASONS`` or "off")
+    inliers: int = 0
+    relative_pose: np.ndarray | None = None  # (4, 4) query camera in the best match's camera frame
+    pose: np.ndarray | None = None  # (4, 4) query camera-to-world, where the best match has a pose
+    place: int = -1  # the recognised place
+    place_from: str = "match"  # "pose" or "match"
+    confidence: float | None = None  # P(place is right): the stream's where a stream was named
+    frame_confidence: float | None = None  # the same from this frame alone
+    stream: dict | None = None  # {"name", "agreeing"} where a stream was named
+    confidence_features: dict | None = field(default=None, repr=False)  # ``confidence.FRAME_FEATURES``
+    stream_features: dict | None = field(default=None, repr=False)  # ``confidence.STREAM_FEATURES``
+    query_structure: Structure | None = field(default=None, repr=False)  # the query's blobs
+    match_structure: Structure | None = field(default=None, repr=False)  # the best match's blobs
+
+    def details_json(self) -> dict | None:
+        """The blobs behind the best match's verification, for drawing it (``vpr.runtime.viz``): both
+        sides' class ids and boxes, and the inlier and outlier correspondences as (query node, match
+        node) pairs. None without verification."""
+        if self.query_structure is None or not self.verifications:
+            return None
+        v, m = self.verifications[0], self.match_structure
+        return {
+            "query": {"labels": self.query_structure.labels.tolist(), "boxes": self.query_structure.boxes.tolist()},
+            "match": None if m is None else {"labels": m.labels.tolist(), "boxes": m.boxes.tolist()},
+            "inlier_pairs": v.pairs.tolist(),
+            "outlier_pairs": v.outlier_pairs.tolist(),
+        }
 
     def to_json(self) -> dict:
         """A JSON-ready summary (the service sends this)."""
+        vs = self.verifications or [None] * len(self.matches)
         return {
             "matches": [
                 {
@@ -64,14 +109,27 @@ class Recognition:
                     "score": s,
                     "pose": None if m.pose is None else m.pose.tolist(),
                     "metadata": m.metadata,
+                    "verified": None if v is None else v.verified,
+                    "inliers": None if v is None else v.inliers,
+                    "reason": None if v is None else v.reason,
                 }
-                for m, s in zip(self.matches, self.scores, strict=True)
+                for m, s, v in zip(self.matches, self.scores, vs, strict=True)
             ],
             "calibrated": self.calibrated,
             "timings_ms": self.timings_ms,
             "num_nodes": self.num_nodes,
             "dropped": self.dropped,
             "labels_from": self.labels_from,
+            "verified": self.verified,
+            "reason": self.reason,
+            "inliers": self.inliers,
+            "relative_pose": None if self.relative_pose is None else self.relative_pose.tolist(),
+            "pose": None if self.pose is None else self.pose.tolist(),
+            "place": self.place,
+            "place_from": self.place_from,
+            "confidence": self.confidence,
+            "frame_confidence": self.frame_confidence,
+            "stream": self.stream,
         }
 
 
@@ -84,6 +142,10 @@ class Recognizer:
         the graph and the embedding, the slow part, run outside it.
     segmenter: turns RGB into labels for frames without them (or for all, with ``labels="segmenter"``).
     labels: where labels come from, one of ``LABEL_SOURCES``.
+    verify: how candidates are verified; ``"model"`` (default) takes the configuration stored with the
+        model's calibration (``VerifyConfig()`` if it has none), None turns verification off.
+    verify_k: how many nearest entries are verified and re-ranked (at least ``k`` are).
+    streams: the per-stream memory (``Streams()`` by default).
     """
 
     def __init__(
@@ -94,6 +156,9 @@ class Recognizer:
         lock: threading.Lock | threading.RLock | None = None,
         segmenter: Segmenter | None = None,
         labels: str = "auto",
+        verify: VerifyConfig | str | None = "model",
+        verify_k: int = 10,
+        streams: Streams | None = None,
     ) -> None:
         if labels not in LABEL_SOURCES:
             raise ValueError(f"unknown label source {labels!r}; valid: {', '.join(LABEL_SOURCES)}")
@@ -113,6 +178,17 @@ class Recognizer:
         self._lock = lock if lock is not None else contextlib.nullcontext()
         cal = embedder.info.calibration
         self._calibration = (float(cal["a"]), float(cal["b"])) if cal else None
+        if verify_k < 1:
+            raise ValueError(f"verify_k must be >= 1, got {verify_k}")
+        stored = embedder.info.raw.get("verification") or {}
+        if isinstance(verify, str):
+            if verify != "model":
+                raise ValueError(f'verify must be a VerifyConfig, "model" or None, got {verify!r}')
+            verify = VerifyConfig.from_json(stored["config"]) if stored.get("config") else VerifyConfig()
+        self.verify_config: VerifyConfig | None = verify
+        self.verify_k = verify_k
+        self.confidence_model = ConfidenceModel.from_json(stored["confidence"]) if stored.get("confidence") else None
+        self.streams = streams if streams is not None else Streams()  # (an empty Streams is falsy)
 
     def labels(self, frame: Frame) -> tuple[np.ndarray, str]:
         """The frame's label image and where it came from (``"frame"`` or ``"segmenter"``)."""
@@ -144,15 +220,44 @@ class Recognizer:
         timings = {"segment": 1e3 * (t1 - t0), "graph": 1e3 * (t2 - t1), "embed": 1e3 * (t3 - t2)}
         return e, g, timings, source
 
-    def recognize(self, frame: Frame, k: int | None = None) -> Recognition:
-        """The frame's ``k`` best matches in the database."""
+    def recognize(self, frame: Frame, k: int | None = None, stream: str | None = None) -> Recognition:
+        """The frame's ``k`` best matches in the database, verified and re-ranked (module docstring);
+        ``stream`` names the robot's stream of frames for temporal consistency."""
+        if stream is not None:
+            self.streams.check_name(stream)
+        k = k or self.k
         t0 = time.perf_counter()
         e, g, timings, source = self.embed(frame)
         t1 = time.perf_counter()
+        cfg = self.verify_config
         with self._lock:
-            matches = self.db.query(e, k or self.k)
+            rows, sims = self.db.query_batch(e[None], max(k, self.verify_k) if cfg is not None else k)
+            rows, sims = rows[0], sims[0].astype(np.float64)
+            structures = self.db.structures(rows) if cfg is not None else None
+            matches = [self.db.match(int(r), float(v)) for r, v in zip(rows, sims, strict=True)]
         t2 = time.perf_counter()
-        timings = timings | {"query": 1e3 * (t2 - t1), "total": 1e3 * (t2 - t0)}
+        out: dict = {}
+        verifications = None
+        if cfg is not None:
+            qs = Structure.of_graph(g)
+            verifications = verify(qs, structures, cfg)
+            key = np.array([v.support for v in verifications]) + cfg.similarity_weight * sims
+            if stream is not None:
+                est = [
+                    None if m.pose is None or v.relative_pose is None else (m.pose @ v.relative_pose)[:3, 3]
+                    for m, v in zip(matches, verifications, strict=True)
+                ]
+                key = key + self.streams.prior(stream, est, [m.place for m in matches])
+            order = np.argsort(-key, kind="stable")[:k]
+            matches = [matches[i] for i in order]
+            verifications = [verifications[i] for i in order]
+            out = self._localise(matches, verifications, key[order], stream)
+            out |= {"query_structure": qs, "match_structure": structures[order[0]]}
+        else:
+            matches = matches[:k]
+            out = {"reason": "off", "place": matches[0].place if matches else -1}
+        t3 = time.perf_counter()
+        timings = timings | {"query": 1e3 * (t2 - t1), "verify": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)}
         scores = self.scores(np.array([m.similarity for m in matches]))
         return Recognition(
             matches=matches,
@@ -163,12 +268,75 @@ class Recognizer:
             dropped=g.dropped + max(0, g.num_nodes - self.embedder.kmax),
             labels_from=source,
             embedding=e,
+            verifications=verifications,
+            **out,
         )
 
+    def _localise(
+        self,
+        matches: list[Match],
+        verifications: list[Verification],
+        keys: np.ndarray,
+        stream: str | None,
+    ) -> dict:
+        """The best (re-ranked) match's pose, place and confidence (module docstring)."""
+        best, v = matches[0], verifications[0]
+        rel = v.relative_pose if v.verified else None
+        pose = best.pose @ rel if rel is not None and best.pose is not None else None
+        place, place_from, margin = best.place, "match", 0.0
+        if pose is not None:
+            with self._lock:
+                at = self.db.place_at(pose[:3, 3])
+            if at is not None:
+                place, place_from, margin = at[1], "pose", min(at[2], MARGIN_CLIP_M)
+        rival = 0.0
+        cm = self.confidence_model
+        rival_m = cm.rival_m if cm is not None else 5.0
+        for m, w, key in zip(matches[1:], verifications[1:], keys[1:], strict=True):
+            if pose is not None and m.pose is not None and w.relative_pose is not None:
+                elsewhere = np.linalg.norm((m.pose @ w.relative_pose)[:3, 3] - pose[:3, 3]) > rival_m
+            else:
+                elsewhere = m.place != place
+            if elsewhere:
+                rival = max(rival, float(key))
+                break  # keys are sorted: the first one elsewhere is the best rival
+        out = {
+            "verified": v.verified,
+            "reason": v.reason,
+            "inliers": v.inliers,
+            "relative_pose": rel,
+            "pose": pose,
+            "place": place,
+            "place_from": place_from,
+        }
+        x = {
+            "bias": 1.0,
+            "similarity": best.similarity,
+            "support": v.support,
+            "log_inliers": float(np.log1p(v.inliers)),
+            "verified": float(v.verified),
+            "rival": rival,
+            "place_margin_m": margin,
+        }
+        out["confidence_features"] = x
+        conf = cm.frame_confidence(x) if cm is not None else None
+        out["frame_confidence"] = out["confidence"] = conf
+        if stream is not None:
+            frame_logit = logit(conf) if conf is not None else 0.0
+            sx = self.streams.observe(stream, None if pose is None else pose[:3, 3], place, frame_logit)
+            out["stream_features"] = sx = {"bias": 1.0, **sx}
+            sc = cm.stream_confidence(sx) if cm is not None else None
+            if sc is not None:
+                out["confidence"] = sc
+            out["stream"] = {"name": stream, "agreeing": int(sx["agreeing"])}
+        return out
+
     def enrol(self, frame: Frame, place: int, metadata: dict | None = None) -> int:
-        """Add the frame to the database as a view of ``place`` (its pose too, if it has one); returns
-        the new entry id. The database is changed in memory only: save it to keep it."""
-        e, _, _, _ = self.embed(frame)
+        """Add the frame to the database as a view of ``place`` (its pose too, if it has one, and its
+        scene structure for verification); returns the new entry id. The database is changed in memory
+        only: save it to keep it."""
+        e, g, _, _ = self.embed(frame)
         poses = None if frame.pose is None else frame.pose[None]
+        structure = Structure.of_graph(g)
         with self._lock:
-            return int(self.db.add(e[None], [place], poses, [metadata or {}])[0])
+            return int(self.db.add(e[None], [place], poses, [metadata or {}], [structure])[0])

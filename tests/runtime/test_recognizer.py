@@ -20,7 +20,7 @@ def frames(tiny_world):
 
 def test_each_enrolled_frame_finds_itself_first(tiny_model, frames):
     emb = Embedder(tiny_model)
-    rec = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), k=3)
+    rec = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), k=3, verify=None)  # the embedding's order
     ids = [rec.enrol(f, f.meta.place, {"index": i}) for i, f in enumerate(frames[:10])]
     assert ids == list(range(10)) and len(rec.db) == 10
     for i, f in enumerate(frames[:10]):
@@ -99,3 +99,91 @@ def test_bad_label_sources_are_named(tiny_model):
         Recognizer(emb, PlaceDB(emb.dim, emb.model_id), labels="gt")
     with pytest.raises(ValueError, match="needs a segmenter"):
         Recognizer(emb, PlaceDB(emb.dim, emb.model_id), labels="segmenter")
+
+
+# ---------------------------------------------------------------------- verification, pose, streams
+
+
+def _db_of(rec: Recognizer, frames, structure: bool = True) -> None:
+    for f in frames:
+        if structure:
+            rec.enrol(f, f.meta.place)
+        else:
+            e, _, _, _ = rec.embed(f)
+            rec.db.add(e[None], [f.meta.place], f.pose[None])
+
+
+def test_an_enrolled_frame_verifies_itself_with_the_identity_pose(tiny_model, frames):
+    emb = Embedder(tiny_model)
+    day = [f for f in frames if f.meta.condition == "day" and f.meta.camera == "forward"]
+    rec = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), k=3)
+    _db_of(rec, day)
+    for f in day:
+        r = rec.recognize(f)
+        assert r.verified and r.reason is None and r.inliers >= 6
+        np.testing.assert_allclose(r.relative_pose, np.eye(4), atol=1e-5)
+        np.testing.assert_allclose(r.pose, f.pose, atol=1e-4)
+        assert r.place == f.meta.place and r.place_from == "pose"
+        assert len(r.verifications) == len(r.matches) == 3 and r.verifications[0].verified
+        assert r.confidence is None or 0.0 <= r.confidence <= 1.0
+        assert set(r.timings_ms) == {*STAGES, "total"} and r.timings_ms["verify"] > 0
+    j = r.to_json()
+    assert j["verified"] is True and len(j["relative_pose"]) == 4 and j["place"] == r.place
+    assert {"verified", "inliers", "reason"} <= set(j["matches"][0])
+    d = r.details_json()
+    assert len(d["query"]["boxes"]) == len(d["query"]["labels"]) and d["inlier_pairs"]
+
+
+def test_other_conditions_get_every_field(tiny_model, frames):
+    emb = Embedder(tiny_model)
+    rec = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), k=5)
+    _db_of(rec, [f for f in frames if f.meta.condition == "day"])
+    for f in (f for f in frames if f.meta.condition == "night"):
+        r = rec.recognize(f)
+        assert isinstance(r.verified, bool) and isinstance(r.inliers, int)
+        assert (r.reason is None) == r.verified
+        assert (r.pose is None) == (not r.verified)  # every entry here has a pose
+        assert r.place in {m.place for m in r.matches} or r.place_from == "pose"
+
+
+def test_entries_without_structure_are_unverifiable(tiny_model, frames):
+    emb = Embedder(tiny_model)
+    day = [f for f in frames if f.meta.condition == "day"]
+    rec = Recognizer(emb, PlaceDB(emb.dim, emb.model_id))
+    _db_of(rec, day, structure=False)
+    r = rec.recognize(day[0])
+    assert not r.verified and r.reason == "unverifiable" and r.pose is None and r.relative_pose is None
+    assert r.place == r.matches[0].place and r.place_from == "match"
+    assert r.matches[0].similarity == pytest.approx(1.0, abs=1e-4)  # still found by embedding
+
+
+def test_verification_can_be_turned_off(tiny_model, frames):
+    emb = Embedder(tiny_model)
+    rec = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), k=2, verify=None)
+    _db_of(rec, frames[:6])
+    r = rec.recognize(frames[0])
+    assert r.verifications is None and r.reason == "off" and not r.verified and len(r.matches) == 2
+    assert r.place == r.matches[0].place and r.timings_ms["verify"] < 1.0
+    with pytest.raises(ValueError, match="verify must be"):
+        Recognizer(emb, PlaceDB(emb.dim, emb.model_id), verify="fast")
+
+
+def test_streams_agree_along_a_traversal_and_bad_names_are_refused_first(tiny_model, frames):
+    from vpr.runtime.confidence import FRAME_FEATURES, ConfidenceModel, StreamConfig, StreamLimitError, Streams
+
+    emb = Embedder(tiny_model)
+    rec = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), streams=Streams(StreamConfig(max_streams=1)))
+    # a confidence model that is sure of every verified match, so the stream's prior and agreement act
+    rec.confidence_model = ConfidenceModel(
+        frame=tuple(5.0 if f == "verified" else 0.0 for f in FRAME_FEATURES), stream=(-1.0, 1.0, 1.0, 0.0)
+    )
+    day = [f for f in frames if f.meta.condition == "day" and f.meta.camera == "forward"]
+    _db_of(rec, day)
+    agreeing = [rec.recognize(f, stream="robot-1").stream["agreeing"] for f in day]
+    assert agreeing[0] == 0 and agreeing[-1] >= 1
+    r = rec.recognize(day[0], stream="robot-1")
+    assert r.frame_confidence is not None and r.confidence != r.frame_confidence
+    with pytest.raises(ValueError, match="at most 64"):
+        rec.recognize(day[0], stream="x" * 100)
+    with pytest.raises(StreamLimitError):
+        rec.recognize(day[0], stream="robot-2")
