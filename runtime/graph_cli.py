@@ -3,6 +3,15 @@
 vpr-graphs data/tiny --out data/tiny-graphs.npz              # all frames, prints Table 1
 vpr-graphs data/tiny --viz 5 --out graph.png                 # frame 5 with its graph drawn on it
 vpr-graphs data/tiny-graphs.npz                              # Table 1 of an existing graph file
+vpr-graphs data/rgbd --viz 5 --out graph.png                 # an RGB-D-only frame: segmented first
+
+Labels (``--labels``, as ``vpr-db``'s): ``auto`` takes a frame's label image and segments the RGB of a frame
+without one (an RGB-D-only dataset, ``vpr-sim --no-labels``) with ``--segmenter`` (default: the shipped
+segmenter; ``--class-map`` for one of your own, ``--viz`` only); ``frame`` requires label images;
+``segmenter`` segments every frame. Without ``--labels``, giving ``--segmenter`` means ``segmenter`` (graphs
+of predicted labels, for training on what the runtime sees). A graph dataset is built from one source
+throughout: ``auto`` on a dataset where some frames lack label images segments them all. The ``--viz``
+picture says where its labels came from.
 """
 
 from __future__ import annotations
@@ -12,8 +21,17 @@ import math
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from vpr.runtime.graph import FEATURE_SETS, GRAPH_PRESETS, NO_DEPTH, GraphConfig
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from vpr.runtime.frame import Frame
+    from vpr.runtime.readers import Dataset
+
+LABEL_SOURCES = ("auto", "frame", "segmenter")  # as vpr.runtime.recognizer's (not imported: it loads onnxruntime)
 
 
 def _names(text: str) -> set[str]:
@@ -57,9 +75,19 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", type=_names, help="only these cameras (comma-separated)")
     p.add_argument("--sequence", type=_names, help="only these sequences (comma-separated)")
     p.add_argument(
+        "--labels",
+        choices=LABEL_SOURCES,
+        help="auto: the label images, or the segmenter's labels where a frame has none; frame: label images "
+        "only; segmenter: segment every frame (default: auto, or segmenter when --segmenter is given)",
+    )
+    p.add_argument(
         "--segmenter",
         type=Path,
-        help="build every graph from this ONNX segmenter's labels instead of the label images (docs/segmenter.md)",
+        help="ONNX segmenter (docs/segmenter.md) for the frames --labels segments (default: the shipped one); "
+        "without --labels, build every graph from its labels instead of the label images",
+    )
+    p.add_argument(
+        "--class-map", type=Path, help="class-map JSON for a segmenter of your own (docs/segmenter.md; --viz only)"
     )
     p.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -82,6 +110,84 @@ def config_from_args(args: argparse.Namespace) -> GraphConfig:
     return replace(cfg, **changes)
 
 
+def label_source(args: argparse.Namespace) -> str:
+    """``--labels``, or its default: ``segmenter`` when a segmenter is given, else ``auto``."""
+    if args.labels is not None:
+        return args.labels
+    return "segmenter" if args.segmenter is not None or args.class_map is not None else "auto"
+
+
+def _no_segmenter_for_frame(labels: str, segmenter: Path | None, class_map: Path | None) -> None:
+    if labels == "frame" and (segmenter is not None or class_map is not None):
+        raise ValueError("a segmenter or class map was given, but --labels frame uses none")
+
+
+def frame_labels(
+    frame: Frame, labels: str, segmenter: Path | None = None, class_map: Path | None = None
+) -> tuple[np.ndarray, str]:
+    """The labels of one frame (``--labels``, module docstring) and where they came from: ``"frame"`` or
+    ``"segmenter <id>"``."""
+    _no_segmenter_for_frame(labels, segmenter, class_map)
+    if frame.labels is not None and labels != "segmenter":
+        return frame.labels, "frame"
+    if labels == "frame":
+        raise ValueError(
+            f"{frame.meta.source} has no label image and --labels frame uses no segmenter; "
+            "--labels auto segments its RGB (with --segmenter, or the shipped segmenter)"
+        )
+    from vpr.runtime import default_segmenter_path
+    from vpr.runtime.segmenter import Segmenter
+
+    seg = Segmenter(segmenter or default_segmenter_path(), class_map=class_map)
+    return seg.segment(frame.rgb, frame.depth), f"segmenter {seg.model_id}"
+
+
+def dataset_segmenter(
+    ds: Dataset, labels: str, segmenter: Path | None = None, class_map: Path | None = None
+) -> Path | None:
+    """The segmenter a graph dataset of ``ds`` is built with (every frame), or None for its label images."""
+    _no_segmenter_for_frame(labels, segmenter, class_map)
+    if labels == "frame" or (labels == "auto" and ds.has_labels):
+        missing = sum(r.labels is None for r in ds.records)
+        if missing:
+            raise ValueError(
+                f"{missing} of the {len(ds)} frames of {ds.root} have no label image and --labels frame uses no "
+                "segmenter; --labels auto segments them (with --segmenter, or the shipped segmenter)"
+            )
+        return None
+    if class_map is not None:
+        raise ValueError(
+            "--class-map works with --viz only: graph datasets are built with segmenters that carry their "
+            "metadata (vpr-export)"
+        )
+    from vpr.runtime import default_segmenter_path
+
+    return segmenter or default_segmenter_path()
+
+
+def save_viz(frame: Frame, labels: np.ndarray, source: str, config: GraphConfig, out: Path):
+    """Draw the graph of ``labels`` over ``frame`` (``graph_viz.draw_graph``), say where the labels came
+    from in the picture, and write the PNG; returns the graph."""
+    import cv2
+
+    from vpr.runtime.graph import build_graph
+    from vpr.runtime.graph_viz import draw_graph
+    from vpr.runtime.viz import put_text
+
+    graph = build_graph(labels, frame.depth, frame.intrinsics, config)
+    img = draw_graph(replace(frame, labels=labels), graph)
+    text = "labels: " + (
+        "the frame's label image"
+        if source == "frame"
+        else source + (" (the frame has none)" if frame.labels is None else "")
+    )
+    put_text(img, text, (8, 42), 0.5)  # below draw_graph's line of counts
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write {out}")
+    return graph
+
+
 def main(argv: list[str] | None = None) -> int:
     p = parser()
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
@@ -97,24 +203,21 @@ def main(argv: list[str] | None = None) -> int:
         from vpr.runtime.readers import open_dataset
 
         ds = open_dataset(args.dataset).select(conditions=args.condition, cameras=args.camera, sequences=args.sequence)
+        labels = label_source(args)
         if args.viz is not None:
-            from vpr.runtime.graph import build_graph
-            from vpr.runtime.graph_viz import save_graph_png
-
             if not 0 <= args.viz < len(ds):
                 p.error(f"--viz {args.viz}: the dataset has frames 0..{len(ds) - 1}")
             frame = ds[args.viz]
-            if frame.labels is None:
-                p.error(f"{frame.meta.source} has no label image to build a graph from")
-            graph = build_graph(frame.labels, frame.depth, frame.intrinsics, config)
-            out = save_graph_png(frame, graph, args.out)
-            print(f"{out}: {graph.num_nodes} nodes, {graph.num_edges} edges ({frame.meta.source})")
+            lab, source = frame_labels(frame, labels, args.segmenter, args.class_map)
+            graph = save_viz(frame, lab, source, config, args.out)
+            print(
+                f"{args.out}: {graph.num_nodes} nodes, {graph.num_edges} edges ({frame.meta.source}; labels: {source})"
+            )
             return 0
-        out = build_graph_dataset(
-            ds, args.out, config, workers=args.workers, progress=not args.quiet, segmenter=args.segmenter
-        )
+        seg = dataset_segmenter(ds, labels, args.segmenter, args.class_map)
+        out = build_graph_dataset(ds, args.out, config, workers=args.workers, progress=not args.quiet, segmenter=seg)
         print(GraphDataset.load(out).summary())
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError, OSError) as exc:
         p.error(str(exc))
     return 0
 
