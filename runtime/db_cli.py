@@ -3,6 +3,7 @@
     vpr-db build DATASET --out places.npz [--model model.onnx] [--condition day --camera forward]
     vpr-db info places.npz
     vpr-db eval DATASET [--db places.npz] [--model model.onnx] [--condition night --camera left] [--json]
+                        [--no-verify] [--streams] [--viz DIR]
 
 ``--model`` defaults to the shipped model (``vpr.runtime.default_model_path()``), ``--db`` to the shipped
 demo database (``default_db_path()``). Labels (``--labels``): ``auto`` uses a dataset's label images and
@@ -13,7 +14,11 @@ segmenter; ``--class-map`` for one of your own, ``docs/segmenter.md``); ``frame`
 dataset's values. ``build`` refuses to replace an existing file unless ``--force`` (or adds to it with
 ``--append``, which checks the model). Errors print ``vpr-db: error: <message>`` and exit 2.
 
-Each step is a function (``build_db``, ``evaluate_db``) that the CLI only wraps.
+``eval`` verifies the matches geometrically by default (``Recognizer``; ``--no-verify`` for the embedding
+alone), ``--streams`` sends each sequence and camera as one stream, ``--viz DIR`` draws the first queries'
+best matches. Each entry ``build`` enrols keeps its scene structure, so that it can be verified.
+
+Each step is a function (``build_db``, ``evaluate_db``, ``evaluate_recognizer``) that the CLI only wraps.
 """
 
 from __future__ import annotations
@@ -30,9 +35,9 @@ from tqdm import tqdm
 from vpr.runtime import default_db_path, default_model_path, default_segmenter_path
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.frame import Frame
-from vpr.runtime.metrics import pr_curve
+from vpr.runtime.metrics import PRCurve, pr_curve
 from vpr.runtime.placedb import DTYPES, PlaceDB
-from vpr.runtime.readers import Dataset, open_frames
+from vpr.runtime.readers import Dataset, open_dataset, open_frames
 from vpr.runtime.readers.cli import _values
 from vpr.runtime.recognizer import LABEL_SOURCES, STAGES, Recognizer
 from vpr.runtime.segmenter import Segmenter
@@ -117,6 +122,16 @@ def build_db(
     return db.save(out)
 
 
+LOCALISED = ((0.5, 5.0), (1.0, 10.0), (5.0, 20.0))  # (metres, degrees) bounds of the localised@ metrics
+
+
+def _pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """Translation (m) and rotation (degrees) between two camera-to-world poses."""
+    dt = float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]))
+    r = estimate[:3, :3].T @ truth[:3, :3]
+    return dt, float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+
+
 def evaluate_db(
     dataset: str | Path | Dataset,
     db: str | Path | None = None,
@@ -129,47 +144,112 @@ def evaluate_db(
     labels: str = "auto",
     segmenter: str | Path | Segmenter | None = None,
     class_map: str | Path | None = None,
+    verify: bool = True,
+    streams: bool = False,
+    viz: str | Path | None = None,
+    viz_count: int = 8,
 ) -> dict:
-    """Query every (filtered) frame against the database: Recall@K, the PR-curve area (VPR-Bench),
-    the recall at 100% precision and per-stage latency (median and 95th percentile, ms)."""
+    """Query every (filtered) frame against the database (``evaluate_recognizer``): Recall@K, the PR curve
+    (area, recall at 100% and 99% precision), pose errors, hloc-style localisation rates and per-stage
+    latency. ``verify=False``: the embedding alone."""
     embedder = Embedder(model or default_model_path())
-    db_path = Path(db or default_db_path())
-    places = PlaceDB.load(db_path, model_id=embedder.model_id)
-    ds = open_frames(dataset, conditions, cameras, sequences)
+    places = PlaceDB.load(Path(db or default_db_path()), model_id=embedder.model_id)
+    whole = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)  # --viz finds map frames in it
+    ds = open_frames(whole, conditions, cameras, sequences)
     seg = open_segmenter(ds, labels, segmenter, class_map)
-    rec = Recognizer(embedder, places, k=max(ks), segmenter=seg, labels=labels)
-    hits, top1, query_places = [], [], []
+    rec = Recognizer(embedder, places, k=max(ks), segmenter=seg, labels=labels, verify="model" if verify else None)
+    out, _ = evaluate_recognizer(rec, ds, ks, streams, progress, viz, viz_count, whole)
+    return out | {"labels": labels}
+
+
+def evaluate_recognizer(
+    rec: Recognizer,
+    ds: Dataset,
+    ks: tuple[int, ...] = (1, 5, 10),
+    streams: bool = False,
+    progress: bool = True,
+    viz: str | Path | None = None,
+    viz_count: int = 8,
+    whole: Dataset | None = None,
+) -> tuple[dict, PRCurve]:
+    """Query the frames of ``ds`` that have a place label; the metrics and the PR curve.
+
+    With verification on (``rec.verify_config``), Recall@1 counts the recognised ``place`` (from the pose
+    where there is one) and the PR curve thresholds the confidence (the re-ranking key for a model without
+    the calibration); without it, the embedding's best match and its similarity. Pose errors are those of
+    verified best matches against the queries' ground-truth poses; ``localised@Xm Ydeg`` is the fraction
+    of all queries whose estimated pose is within both bounds. ``streams`` sends each sequence and camera
+    as one stream, in dataset order. ``viz`` draws the first ``viz_count`` queries' best matches into that
+    folder (``vpr.runtime.viz``), finding the matched entries' images in ``whole`` where they are."""
+    verify = rec.verify_config is not None
+    hits, top1, query_places, errors, localised = [], [], [], [], []
+    verified = 0
     timings: dict[str, list[float]] = {s: [] for s in (*STAGES, "total")}
+    drawn = 0
     for frame in tqdm(ds, total=len(ds), desc="querying", unit="frame", disable=not progress):
         if frame.meta.place < 0:
             continue
-        r = rec.recognize(frame)
-        hits.append([m.place == frame.meta.place for m in r.matches] + [False] * (max(ks) - len(r.matches)))
-        top1.append(r.matches[0].similarity)
+        stream = f"{frame.meta.sequence}/{frame.meta.camera}" if streams else None
+        r = rec.recognize(frame, stream=stream)
+        ranked = [m.place == frame.meta.place for m in r.matches]
+        ranked += [False] * (max(ks) - len(ranked))
+        if verify:
+            ranked[0] = r.place == frame.meta.place  # the recognised place, from the pose where it has one
+            ranked = [ranked[0] or h for h in ranked]
+        hits.append(ranked)
+        if not verify:
+            top1.append(r.matches[0].similarity)
+        elif r.confidence is not None:
+            top1.append(r.confidence)
+        else:
+            top1.append(r.verifications[0].support + rec.verify_config.similarity_weight * r.matches[0].similarity)
         query_places.append(frame.meta.place)
+        verified += r.verified
+        err = _pose_error(r.pose, frame.pose) if r.pose is not None and frame.pose is not None else None
+        if r.verified and err is not None:
+            errors.append(err)
+        localised.append([err is not None and err[0] <= m and err[1] <= d for m, d in LOCALISED])
         for s, v in r.timings_ms.items():
             timings[s].append(v)
+        if viz is not None and drawn < viz_count and verify:
+            from vpr.runtime.viz import draw_match, find_frame, title_for
+
+            mf = find_frame(whole or ds, r.matches[0].metadata)
+            out_png = Path(viz) / f"query-{drawn:03d}.png"
+            draw_match(out_png, frame.rgb, r.details_json(), None if mf is None else mf.rgb, title_for(r.to_json()))
+            drawn += 1
     if not hits:
         raise ValueError("none of the query frames has a place label; nothing to evaluate")
+    places = rec.db
     hit = np.array(hits)
     has_match = np.isin(query_places, places.places)
     curve = pr_curve(np.array(top1), hit[:, 0], has_match)
     out: dict = {f"recall@{k}": float(hit[:, :k].any(axis=1).mean()) for k in ks}
+    err = np.array(errors).reshape(-1, 2)
+    loc = np.array(localised).reshape(-1, len(LOCALISED))
     out |= {
         "pr_auc": curve.auc,
         "recall@100%precision": curve.recall_at_100_precision,
+        "recall@99%precision": curve.recall_at_precision(0.99),
+        "pose_error_m_median": float(np.median(err[:, 0])) if len(err) else None,
+        "pose_error_deg_median": float(np.median(err[:, 1])) if len(err) else None,
+        **{f"localised@{m:g}m{d:g}deg": float(loc[:, i].mean()) for i, (m, d) in enumerate(LOCALISED)},
+        "verified": verified / len(hits),
+        "verification": verify,
+        "streams": streams,
+        "confidence_calibrated": verify and rec.confidence_model is not None,
         "queries": len(hits),
         "queries_with_place_in_db": int(has_match.sum()),
         "database_entries": len(places),
         "database_places": len(np.unique(places.places)),
-        "model_id": embedder.model_id,
-        "labels": labels,
-        "segmenter_id": None if seg is None else seg.info.model_id,
+        "database_with_structure": int(places.has_structure.sum()),
+        "model_id": rec.embedder.model_id,
+        "segmenter_id": None if rec.segmenter is None else rec.segmenter.info.model_id,
     }
     for s, v in timings.items():
         out[f"{s}_ms_median"] = float(np.median(v))
         out[f"{s}_ms_p95"] = float(np.percentile(v, 95))
-    return out
+    return out, curve
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -216,6 +296,12 @@ def build_parser() -> argparse.ArgumentParser:
     filters(e)
     e.add_argument("--json", action="store_true", help="print one JSON line instead of a table")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.add_argument("--no-verify", action="store_true", help="the embedding alone: no geometric verification")
+    e.add_argument(
+        "--streams", action="store_true", help="send each sequence and camera as one stream (temporal consistency)"
+    )
+    e.add_argument("--viz", type=Path, metavar="DIR", help="draw the first queries' best matches into DIR")
+    e.add_argument("--viz-count", type=int, default=8, metavar="N", help="how many queries --viz draws")
     return p
 
 
@@ -259,6 +345,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 labels=args.labels,
                 segmenter=args.segmenter,
                 class_map=args.class_map,
+                verify=not args.no_verify,
+                streams=args.streams,
+                viz=args.viz,
+                viz_count=args.viz_count,
             )
             if args.json:
                 print(json.dumps(m))

@@ -131,3 +131,59 @@ def test_labels_segmenter_segments_a_labelled_dataset(tiny_model, tiny_segmenter
     assert main(["eval", str(tiny_world), "--db", str(db), "--json", *args, *seg]) == 0
     m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert m["labels"] == "segmenter" and m["queries"] == 8
+
+
+ISSUE_KEYS = {
+    "recall@1",
+    "recall@5",
+    "recall@10",
+    "pr_auc",
+    "recall@100%precision",
+    "recall@99%precision",
+    "pose_error_m_median",
+    "pose_error_deg_median",
+    "localised@0.5m5deg",
+    "localised@1m10deg",
+    "localised@5m20deg",
+    "verify_ms_median",
+}
+
+
+def test_eval_verifies_by_default_and_reports_poses(tiny_model, tiny_world, tmp_path, capsys):
+    db = tmp_path / "places.npz"
+    args = ["--model", str(tiny_model), "--quiet"]
+    assert main(["build", str(tiny_world), "--out", str(db), "--condition", "day", "--camera", "forward", *args]) == 0
+    capsys.readouterr()
+    assert PlaceDB.load(db).has_structure.all()
+    query = ["eval", str(tiny_world), "--db", str(db), "--condition", "day", "--camera", "forward", "--json", *args]
+    assert main(query) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert ISSUE_KEYS <= set(m) and m["verification"] is True and m["verified"] == 1.0
+    # the map's own frames: right, and localised exactly
+    assert m["recall@1"] == 1.0 and m["pose_error_m_median"] < 1e-3 and m["localised@0.5m5deg"] == 1.0
+    assert m["verify_ms_median"] > 0
+    assert main([*query, "--no-verify"]) == 0
+    off = json.loads(capsys.readouterr().out)
+    assert off["verification"] is False and off["verified"] == 0.0 and off["pose_error_m_median"] is None
+    assert off["localised@5m20deg"] == 0.0
+    viz = tmp_path / "viz"
+    night = ["eval", str(tiny_world), "--db", str(db), "--condition", "night", "--camera", "forward", "--json", *args]
+    assert main([*night, "--streams", "--viz", str(viz), "--viz-count", "3"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["streams"] is True and m["queries"] == 8
+    assert sorted(p.name for p in viz.iterdir()) == ["query-000.png", "query-001.png", "query-002.png"]
+
+
+def test_eval_of_an_old_database_reports_it_unverifiable(tiny_model, tiny_world, tmp_path, capsys):
+    db = tmp_path / "places.npz"
+    args = ["--model", str(tiny_model), "--quiet"]
+    assert main(["build", str(tiny_world), "--out", str(db), "--condition", "day", "--camera", "forward", *args]) == 0
+    capsys.readouterr()
+    with np.load(db) as f:  # the same database as format version 1 wrote it
+        arrays = {k: f[k] for k in f.files if not k.startswith("struct_")}
+    arrays["format_version"] = np.array(1, dtype=np.int64)
+    np.savez(db, **arrays)
+    query = ["eval", str(tiny_world), "--db", str(db), "--condition", "day", "--camera", "forward", "--json", *args]
+    assert main(query) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["database_with_structure"] == 0 and m["verified"] == 0.0 and m["recall@1"] == 1.0
