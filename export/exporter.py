@@ -195,7 +195,9 @@ def _metadata(ckpt: dict, mid: str, cfg: ExportConfig, extra: dict) -> dict:
     } | extra
 
 
-def _write_metadata(src: Path, dst: Path, meta: dict) -> None:
+def write_metadata(src: Path, dst: Path, meta: dict) -> None:
+    """Write the ONNX model ``src`` to ``dst`` (atomically; ``dst`` may be ``src``) with ``meta`` as its
+    graphvpr metadata."""
     import onnx
 
     model = onnx.load(str(src))
@@ -271,7 +273,7 @@ def export_model(
             "int8_mean_cosine": cos_mean,
         }
         meta = _metadata(ckpt, mid, cfg, {"calibration": calibration, "export_checks": checks})
-        _write_metadata(final, out, meta)
+        write_metadata(final, out, meta)
     return ExportReport(
         path=out,
         model_id=mid,

@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 import torch
 
-from vpr.export.exporter import _quiet, _session, _write_metadata, model_id
+from vpr.export.exporter import _quiet, _session, model_id, write_metadata
 from vpr.models.segnet import SegNet
 from vpr.models.train_seg import CHECKPOINT_KIND, load_segmenter, normalise
 from vpr.runtime import code_version
@@ -204,7 +204,7 @@ def export_segmenter(
                 f"(> {cfg.parity_tolerance:.0e}); nothing written"
             )
         checks = {"parity_max_abs": parity, "label_agreement": agreement}
-        _write_metadata(raw, out, _metadata(ckpt, mid, checks))
+        write_metadata(raw, out, _metadata(ckpt, mid, checks))
     return SegExportReport(
         path=out,
         model_id=mid,

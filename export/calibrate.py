@@ -1,0 +1,199 @@
+"""``vpr-calibrate``: fit the verified-match confidence of a model on validation frames and store it in
+the model file.
+
+    vpr-calibrate model.onnx DATASET [--map-condition dawn --map-camera forward] [--out calibrated.onnx]
+
+The map (``--map-condition``/``--map-camera``/``--map-sequence``) is enrolled in memory with its scene
+structure and poses; every other traversal and camera of ``DATASET`` (or those of ``--query-*``) is
+queried against it through ``Recognizer``, each traversal and camera as one stream in route order, as a
+robot would send it. The frame confidence (``vpr.runtime.confidence.FRAME_FEATURES``) is a logistic fit
+of "the recognised place is the query's place" on the features of every query; the stream confidence a
+second fit on the stream features that the fitted frame confidence gives along each stream. Both, with
+the verification configuration used, go into the model's metadata under ``verification`` (the
+embedding weights and so the model id are unchanged: databases built with the model stay valid).
+
+Calibrate on a world that neither the model nor the segmenter was trained on, and evaluate on yet
+another. Labels follow ``vpr-db`` (``--labels``, ``--segmenter``, ``--class-map``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from vpr.export.exporter import write_metadata
+from vpr.runtime.confidence import FRAME_FEATURES, STREAM_FEATURES, ConfidenceModel
+from vpr.runtime.db_cli import open_segmenter
+from vpr.runtime.embedder import Embedder
+from vpr.runtime.metrics import fit_logistic
+from vpr.runtime.placedb import PlaceDB
+from vpr.runtime.readers import Dataset, open_dataset, open_frames
+from vpr.runtime.readers.cli import _values
+from vpr.runtime.recognizer import LABEL_SOURCES, Recognizer
+from vpr.runtime.verify import DOFS, VerifyConfig
+
+PROG = "vpr-calibrate"
+L2 = 1e-2  # a light ridge: keeps the weights finite where a feature separates the training set
+
+
+def query_sets(ds: Dataset, map_ds: Dataset) -> list[tuple[str, str]]:
+    """The (sequence, camera) pairs of ``ds`` with frames outside the map, in the dataset's order."""
+    in_map = {(r.meta.sequence, r.meta.camera) for r in map_ds.records}
+    seen: list[tuple[str, str]] = []
+    for r in ds.records:
+        key = (r.meta.sequence, r.meta.camera)
+        if key not in in_map and key not in seen:
+            seen.append(key)
+    return seen
+
+
+def calibrate(
+    model: str | Path,
+    dataset: str | Path | Dataset,
+    out: str | Path | None = None,
+    map_conditions: Sequence[str] | None = ("dawn",),
+    map_cameras: Sequence[str] | None = ("forward",),
+    map_sequences: Sequence[str] | None = None,
+    query_conditions: Sequence[str] | None = None,
+    query_cameras: Sequence[str] | None = None,
+    labels: str = "auto",
+    segmenter: str | Path | None = None,
+    class_map: str | Path | None = None,
+    verify: VerifyConfig | None = None,
+    progress: bool = True,
+) -> Path:
+    """Fit the confidence of ``model`` (module docstring) and write the model with it to ``out``
+    (``model`` itself by default, replaced atomically). Returns the path written."""
+    model = Path(model)
+    out = Path(out) if out is not None else model
+    embedder = Embedder(model)
+    base = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)
+    map_ds = open_frames(base, map_conditions, map_cameras, map_sequences)
+    queries = open_frames(base, query_conditions, query_cameras)
+    sets = query_sets(queries, map_ds)
+    if not sets:
+        raise ValueError("no query frames outside the map: name other --query-* or --map-* values")
+    seg = open_segmenter(map_ds, labels, segmenter, class_map)
+    cfg = verify or VerifyConfig()
+    db = PlaceDB(embedder.dim, embedder.model_id)
+    rec = Recognizer(embedder, db, segmenter=seg, labels=labels, verify=cfg)
+    rec.confidence_model = None  # features only: the fit below makes the model
+    for frame in tqdm(map_ds, desc="map", unit="frame", disable=not progress):
+        if frame.meta.place >= 0:
+            rec.enrol(frame, frame.meta.place)
+    if not len(db):
+        raise ValueError("none of the map frames has a place label")
+
+    def run(streams: bool) -> tuple[list[dict], np.ndarray]:
+        rows, right = [], []
+        for seq, cam in sets:
+            name = f"{seq}/{cam}"
+            part = queries.select(sequences={seq}, cameras={cam})
+            for frame in tqdm(part, desc=name + (" (stream)" if streams else ""), disable=not progress):
+                if frame.meta.place >= 0:
+                    r = rec.recognize(frame, stream=name if streams else None)
+                    rows.append(r.stream_features if streams else r.confidence_features)
+                    right.append(r.place == frame.meta.place)
+        return rows, np.array(right)
+
+    # 1. the frame confidence, from every query on its own
+    rows, y = run(streams=False)
+    if len(rows) < 10:
+        raise ValueError(f"only {len(rows)} labelled query frames: too few to calibrate on")
+    x = np.array([[row[f] for f in FRAME_FEATURES] for row in rows])
+    rec.confidence_model = ConfidenceModel(frame=tuple(float(w) for w in fit_logistic(x, y, L2)))
+    # 2. the stream confidence, from the queries sent as streams with that frame confidence (which the
+    # streams' ranking prior and agreement features use)
+    srows, sy = run(streams=True)
+    xs = np.array([[row[f] for f in STREAM_FEATURES] for row in srows])
+    model_conf = replace(rec.confidence_model, stream=tuple(float(w) for w in fit_logistic(xs, sy, L2)))
+
+    meta = dict(embedder.info.raw)
+    meta["verification"] = {
+        "config": cfg.to_json(),
+        "confidence": model_conf.to_json(),
+        "fitted_on": {
+            "dataset": str(map_ds.root),
+            "map": {"conditions": map_conditions, "cameras": map_cameras, "sequences": map_sequences},
+            "queries": [f"{s}/{c}" for s, c in sets],
+            "frames": len(rows),
+            "right": int(y.sum()),
+            "right_in_streams": int(sy.sum()),
+            "labels": labels,
+            "segmenter_id": None if seg is None else seg.info.model_id,
+            "date": time.strftime("%Y-%m-%d"),
+        },
+    }
+    write_metadata(model, out, meta)
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Fit the verified-match confidence of an ONNX model from vpr-export on a labelled "
+        "validation dataset and store it in the model's metadata.",
+    )
+    p.add_argument("model", type=Path, help="ONNX model from vpr-export")
+    p.add_argument("dataset", type=Path, help="validation dataset with place labels and poses (not a training world)")
+    p.add_argument("--out", type=Path, help="where to write the calibrated model (default: replace MODEL)")
+    for side, default in (("map", {"condition": "dawn", "camera": "forward"}), ("query", {})):
+        for what, plural in (("condition", "conditions"), ("camera", "cameras"), ("sequence", "sequences")):
+            if side == "query" and what == "sequence":
+                continue
+            dflt = default.get(what)
+            p.add_argument(
+                f"--{side}-{what}",
+                action="append",
+                metavar="A,B",
+                help=f"{side} frames: only these {plural} (comma-separated)"
+                + (f"; default {dflt}" if dflt else "; default: all but the map's"),
+            )
+    p.add_argument(
+        "--labels",
+        choices=LABEL_SOURCES,
+        default="auto",
+        help="auto: label images where the dataset has them, else the segmenter; frame; segmenter: segment all",
+    )
+    p.add_argument("--segmenter", type=Path, help="ONNX segmenter (default: the shipped one)")
+    p.add_argument("--class-map", type=Path, help="class-map JSON for a segmenter of your own (docs/segmenter.md)")
+    p.add_argument("--dof", type=int, choices=DOFS, default=4, help="4: level cameras (gravity known), 6: any tilt")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        path = calibrate(
+            args.model,
+            args.dataset,
+            args.out,
+            map_conditions=_values(args.map_condition) or ["dawn"],
+            map_cameras=_values(args.map_camera) or ["forward"],
+            map_sequences=_values(args.map_sequence),
+            query_conditions=_values(args.query_condition),
+            query_cameras=_values(args.query_camera),
+            labels=args.labels,
+            segmenter=args.segmenter,
+            class_map=args.class_map,
+            verify=VerifyConfig(dof=args.dof),
+            progress=not args.quiet,
+        )
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    fitted = Embedder(path).info.raw["verification"]["fitted_on"]
+    print(f"wrote {path}: confidence fitted on {fitted['frames']} query frames ({fitted['right']} right)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
