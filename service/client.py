@@ -3,6 +3,8 @@
     with Client("tcp://127.0.0.1:5555") as c:
         c.ping()
         result = c.query(rgb, depth, intrinsics, labels=labels, k=5)   # numpy in, dicts out
+        result["place"], result["verified"], result["confidence"], result["pose"]
+        c.query(rgb, depth, intrinsics, labels=labels, stream="robot-1", details=True)  # one robot's frames
         c.enroll(rgb, depth, intrinsics, labels=labels, place=7, pose=pose)
 
 Requests use a REQ socket and the "Lazy Pirate" pattern: wait ``timeout_ms`` for the reply; if none
@@ -125,8 +127,22 @@ class Client:
         intrinsics: Sequence[float],
         labels: np.ndarray | None = None,
         k: int = 5,
+        stream: str | None = None,
+        details: bool = False,
     ) -> dict:
-        return self.request("query", rgb=rgb, depth=depth, labels=labels, intrinsics=list(intrinsics), k=k)
+        """Recognise one frame. ``stream`` names this robot's stream of consecutive frames (temporal
+        consistency: the reply's ``confidence`` then counts the earlier frames that agree); ``details``
+        asks for the blobs behind the best match's verification (the reply's ``details``, for drawing)."""
+        return self.request(
+            "query",
+            rgb=rgb,
+            depth=depth,
+            labels=labels,
+            intrinsics=list(intrinsics),
+            k=k,
+            stream=stream,
+            details=True if details else None,  # left out unless asked for
+        )
 
     def enroll(
         self,

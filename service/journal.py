@@ -32,8 +32,13 @@ A checksum-valid record whose JSON cannot be decoded is a ``ValueError`` too.
 ``DurableDB`` records (every record carries ``"op"`` and ``"model_id"``):
 
     enroll    {"op": "enroll", "entry_id", "place", "metadata", "request_key"}; arrays "embedding" [D] float64
-              (exactly as given, before normalisation, so replay stores the same bits) and, if there is a
-              pose, "pose" [4, 4] float64
+              (exactly as given, before normalisation, so replay stores the same bits), if there is a
+              pose, "pose" [4, 4] float64, and, if the entry keeps its scene structure (what geometric
+              verification checks, ``vpr.runtime.verify.Structure``), its N blobs: "struct_labels" [N]
+              uint8, "struct_xyz" [N, 3] float32 (NaN: no depth), "struct_areas" [N] int32, "struct_boxes"
+              [N, 4] int16 and "struct_image_size" [2] int32 (width, height). A record without the
+              ``struct_*`` arrays (every record written before they existed) replays as an entry without
+              structure; a record with only some of them is a ValueError.
     remove    {"op": "remove", "count", "request_key"}; array "entry_ids" [M] int64: the ids the remove
               resolved to (a remove by places is journaled as the entry ids it removed, so replaying it
               never touches entries enrolled later)
@@ -76,6 +81,7 @@ from typing import Any
 import numpy as np
 
 from vpr.runtime.placedb import PlaceDB, as_int_array, fsync_dir
+from vpr.runtime.verify import Structure
 
 try:
     import fcntl
@@ -87,8 +93,16 @@ HEADER = struct.Struct("<4sIII")
 _U32_MAX = 0xFFFFFFFF
 _ARRAY_KINDS = "biuf"
 DEFAULT_MAX_REQUEST_KEYS = 100_000
+#: The journal arrays of an enroll's scene structure (module docstring), and the dtype each is stored as.
+STRUCT_ARRAYS = {
+    "struct_labels": np.dtype(np.uint8),
+    "struct_xyz": np.dtype(np.float32),
+    "struct_areas": np.dtype(np.int32),
+    "struct_boxes": np.dtype(np.int16),
+    "struct_image_size": np.dtype(np.int32),
+}
 
-__all__ = ["DEFAULT_MAX_REQUEST_KEYS", "HEADER", "MAGIC", "DurableDB", "Journal", "JournalReplay"]
+__all__ = ["DEFAULT_MAX_REQUEST_KEYS", "HEADER", "MAGIC", "STRUCT_ARRAYS", "DurableDB", "Journal", "JournalReplay"]
 
 
 # ---------------------------------------------------------------------------------------------- Journal
@@ -515,9 +529,13 @@ class DurableDB:
         pose: Any = None,
         metadata: dict | None = None,
         request_key: str | None = None,
+        structure: Structure | None = None,
     ) -> tuple[int, bool]:
-        """Enrol one [D] embedding of ``place`` (with an optional 4x4 camera-to-world ``pose`` and a metadata
-        dict), durably: it is validated, journaled and fsynced, then added. Returns ``(entry_id, duplicate)``.
+        """Enrol one [D] embedding of ``place`` (with an optional 4x4 camera-to-world ``pose``, a metadata
+        dict and the frame's scene ``structure``, ``Structure.of_graph(graph)``, which geometric verification
+        checks queries against), durably: it is validated, journaled and fsynced, then added. Returns
+        ``(entry_id, duplicate)``. The structure is journaled with the entry, so it survives a restart (journal
+        replay) and ``save``; an entry enrolled without one is found by its embedding but is unverifiable.
 
         With a ``request_key`` (e.g. ``f"{client_identity_hex}:{request_id}"``) seen before (among the last
         ``max_request_keys``, across restarts), nothing is enrolled and the original entry id is returned with
@@ -534,7 +552,7 @@ class DurableDB:
             seen = self._seen(key, "enroll")
             if seen is not None:
                 return seen, True
-            emb, place_id, pose_arr, meta = self._validate_enroll(embedding, place, pose, metadata)
+            emb, place_id, pose_arr, meta, struct = self._validate_enroll(embedding, place, pose, metadata, structure)
             entry_id = self._db.next_id
             record = {
                 "op": "enroll",
@@ -544,9 +562,13 @@ class DurableDB:
                 "metadata": meta,
                 "request_key": key,
             }
-            arrays = {"embedding": emb} if pose_arr is None else {"embedding": emb, "pose": pose_arr}
+            arrays = {"embedding": emb}
+            if pose_arr is not None:
+                arrays["pose"] = pose_arr
+            if struct is not None:
+                arrays |= _structure_arrays(struct)
             self._journal.append(record, arrays)
-            ids = self._apply(lambda: self._db.add(emb, place_id, poses=pose_arr, metadata=[meta]))
+            ids = self._apply(lambda: self._db.add(emb, place_id, poses=pose_arr, metadata=[meta], structures=[struct]))
             assert ids.tolist() == [entry_id], f"the enroll got entry ids {ids.tolist()}, journaled as {entry_id}"
             self._remember(key, "enroll", entry_id)
             return entry_id, False
@@ -616,17 +638,19 @@ class DurableDB:
             raise
 
     def _validate_enroll(
-        self, embedding: Any, place: Any, pose: Any, metadata: Any
-    ) -> tuple[np.ndarray, int, np.ndarray | None, dict]:
+        self, embedding: Any, place: Any, pose: Any, metadata: Any, structure: Any
+    ) -> tuple[np.ndarray, int, np.ndarray | None, dict, Structure | None]:
         """Run PlaceDB.add's checks on a scratch database; returns what to journal and add: the embedding as
-        float64 [D], the place id, the pose (float64 4x4) or None and the metadata's JSON round trip."""
+        float64 [D], the place id, the pose (float64 4x4) or None, the metadata's JSON round trip and the
+        structure in its stored dtypes (``_canonical_structure``) or None."""
+        struct = None if structure is None else _canonical_structure(structure)
         scratch = PlaceDB(self._db.dim, self._db.model_id, self._db.dtype)
         scratch.add(embedding, place, poses=pose, metadata=metadata)
         if len(scratch) != 1:
             raise ValueError(f"enroll takes one [{self._db.dim}] embedding, got {len(scratch)}")
         emb = np.asarray(embedding).astype(np.float64).reshape(self._db.dim)
         pose_arr = scratch.poses[0].copy() if scratch.has_pose[0] else None
-        return emb, int(scratch.places[0]), pose_arr, scratch.metadata[0]
+        return emb, int(scratch.places[0]), pose_arr, scratch.metadata[0], struct
 
     def _seen(self, key: str | None, op: str) -> int | None:
         if key is None or key not in self._requests:
@@ -681,8 +705,13 @@ class DurableDB:
             self.skipped += 1
         elif entry_id == self._db.next_id:
             try:
+                struct = _structure_of_arrays(arrays)
                 ids = self._db.add(
-                    arrays["embedding"], int(record["place"]), poses=arrays.get("pose"), metadata=[record["metadata"]]
+                    arrays["embedding"],
+                    int(record["place"]),
+                    poses=arrays.get("pose"),
+                    metadata=[record["metadata"]],
+                    structures=[struct],
                 )
             except ValueError as exc:
                 raise bad(f"(enroll of entry {entry_id}) cannot be applied: {exc}") from None
@@ -729,6 +758,88 @@ class DurableDB:
 
 
 # ---------------------------------------------------------------------------------------------- helpers
+
+
+def _canonical_structure(structure: Any) -> Structure:
+    """``structure`` with its arrays in the dtypes the journal and ``places.npz`` store (copies), or ValueError
+    for what they cannot hold exactly: a class id, area, box coordinate or image size out of its type's range,
+    an infinite blob centre (NaN, no depth, is fine)."""
+    if not isinstance(structure, Structure):
+        raise ValueError(f"structure must be a vpr.runtime.verify.Structure or None, got {type(structure).__name__}")
+    try:
+        size = np.asarray(structure.image_size)
+    except (TypeError, ValueError):
+        size = np.zeros(0)
+    if size.shape != (2,) or size.dtype.kind not in "iu":
+        raise ValueError(f"structure.image_size must be (width, height) integers, got {structure.image_size!r}")
+    arrays = {
+        "struct_labels": structure.labels,
+        "struct_xyz": structure.xyz,
+        "struct_areas": structure.areas,
+        "struct_boxes": structure.boxes,
+        "struct_image_size": size,
+    }
+    out = {}
+    for name, dtype in STRUCT_ARRAYS.items():
+        a = np.asarray(arrays[name])
+        if dtype.kind == "f":
+            if a.dtype.kind not in "iuf":
+                raise ValueError(f"structure {name[7:]} must be numbers, got dtype {a.dtype}")
+            with np.errstate(over="ignore", invalid="ignore"):
+                cast = a.astype(dtype)
+            if np.isinf(cast).any():
+                raise ValueError(f"structure {name[7:]} holds an infinite value (NaN marks a blob without depth)")
+        else:
+            if a.dtype.kind not in "biu":
+                raise ValueError(f"structure {name[7:]} must be integers, got dtype {a.dtype}")
+            info = np.iinfo(dtype)
+            if a.size and (int(a.min()) < info.min or int(a.max()) > info.max):
+                raise ValueError(f"structure {name[7:]} has values outside {dtype} ({info.min}..{info.max})")
+            cast = a.astype(dtype)
+        out[name] = np.ascontiguousarray(cast)
+    if (out["struct_image_size"] < 0).any():
+        raise ValueError(f"structure.image_size must be non-negative, got {structure.image_size!r}")
+    return _structure_of_arrays(out)
+
+
+def _structure_arrays(structure: Structure) -> dict[str, np.ndarray]:
+    """The journal arrays of a (canonical) structure."""
+    return {
+        "struct_labels": structure.labels,
+        "struct_xyz": structure.xyz,
+        "struct_areas": structure.areas,
+        "struct_boxes": structure.boxes,
+        "struct_image_size": np.array(structure.image_size, dtype=np.int32),
+    }
+
+
+def _structure_of_arrays(arrays: Mapping[str, np.ndarray]) -> Structure | None:
+    """The structure an enroll record's arrays hold; None when it has none (an older record); ValueError when
+    it has only some of them or they disagree."""
+    present = [name for name in STRUCT_ARRAYS if name in arrays]
+    if not present:
+        return None
+    if len(present) != len(STRUCT_ARRAYS):
+        missing = [name for name in STRUCT_ARRAYS if name not in arrays]
+        raise ValueError(f"has the structure arrays {', '.join(present)} but not {', '.join(missing)}")
+    for name, dtype in STRUCT_ARRAYS.items():
+        if arrays[name].dtype != dtype:
+            raise ValueError(f"has a {name} of dtype {arrays[name].dtype}, expected {dtype}")
+    size, labels = arrays["struct_image_size"], arrays["struct_labels"]
+    if size.shape != (2,) or labels.ndim != 1:
+        raise ValueError(
+            f"has a struct_image_size of shape {size.shape} and struct_labels of shape {labels.shape}, "
+            "expected [2] and [N]"
+        )
+    if np.isinf(arrays["struct_xyz"]).any():
+        raise ValueError("has a struct_xyz holding an infinite value")
+    return Structure(
+        labels=labels,
+        xyz=arrays["struct_xyz"],
+        areas=arrays["struct_areas"],
+        boxes=arrays["struct_boxes"],
+        image_size=(int(size[0]), int(size[1])),
+    )
 
 
 def _check_key(key: Any) -> str | None:

@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from vpr.runtime.classes import NUM_CLASSES
+from vpr.runtime.confidence import StreamConfig
 from vpr.runtime.frame import Frame, FrameMeta, Intrinsics
 from vpr.runtime.readers.base import bgr_to_rgb, depth_to_metres
 
@@ -49,7 +50,7 @@ FRAME_OPS = ("query", "enroll")
 OP_FIELDS: dict[str, tuple[str, ...]] = {
     "ping": (),
     "info": (),
-    "query": ("k",),
+    "query": ("k", "stream", "details"),
     "enroll": ("place", "pose", "metadata"),
     "remove": ("entry_ids", "places"),
     "save": (),
@@ -60,6 +61,8 @@ OP_FIELDS: dict[str, tuple[str, ...]] = {
 #: ``(client, id)`` so a retry is applied once.
 COMMON_FIELDS = ("client",)
 DEFAULT_K = 5
+#: Characters of a query's ``stream`` name at most (the recogniser's limit, ``vpr.runtime.confidence``).
+MAX_STREAM_LENGTH = StreamConfig.max_name_length
 ARRAY_NAMES = ("rgb", "depth", "labels")
 ENCODINGS = ("raw", "png", "jpeg")
 #: Millimetres per unit of uint16 depth.
@@ -170,6 +173,8 @@ class Request:
         frame: the frame of a ``query``/``enroll`` (``meta.source == "zmq"``; an enroll's pose is set on it),
             else ``None``.
         k: matches wanted (``query``; ``DEFAULT_K`` when not given and for other ops).
+        stream: the stream name of a ``query`` (consecutive frames of one robot), else ``None``.
+        details: whether a ``query`` asks for the verification details (``False`` when not given).
         place: the place id of an ``enroll``, else ``None``.
         pose: the (4, 4) float64 camera-to-world pose of an ``enroll`` if given, else ``None``.
         metadata: the metadata dict of an ``enroll`` (``{}`` when not given and for other ops).
@@ -183,6 +188,8 @@ class Request:
     header: dict
     frame: Frame | None = None
     k: int = DEFAULT_K
+    stream: str | None = None
+    details: bool = False
     place: int | None = None
     pose: np.ndarray | None = None
     metadata: dict = field(default_factory=dict)
@@ -414,6 +421,8 @@ def _parse_fields(op: str, header: Mapping[str, Any], limits: Limits) -> dict[st
     out: dict[str, Any] = {"client": _field_client(header, limits)}
     if op == "query":
         out["k"] = _field_k(header, limits)
+        out["stream"] = _field_stream(header)
+        out["details"] = _field_details(header)
     elif op == "enroll":
         out["place"] = _field_place(header)
         out["metadata"] = _field_metadata(header, limits)
@@ -447,6 +456,29 @@ def _field_k(header: Mapping[str, Any], limits: Limits) -> int:
     if k > limits.max_k:
         raise ProtocolError(TOO_LARGE, f"'k' is {_short(k)}, the limit is {limits.max_k}")
     return k
+
+
+def _field_stream(header: Mapping[str, Any]) -> str | None:
+    stream = header.get("stream")
+    if stream is None:
+        return None
+    if not isinstance(stream, str) or not stream:
+        raise ProtocolError(BAD_FIELD, f"'stream' must be a non-empty string (a stream name), got {_describe(stream)}")
+    if len(stream) > MAX_STREAM_LENGTH:
+        raise ProtocolError(
+            BAD_FIELD,
+            f"'stream' is a string of {len(stream)} characters; a stream name has at most {MAX_STREAM_LENGTH}",
+        )
+    return stream
+
+
+def _field_details(header: Mapping[str, Any]) -> bool:
+    details = header.get("details")
+    if details is None:
+        return False
+    if not isinstance(details, bool):
+        raise ProtocolError(BAD_FIELD, f"'details' must be true or false, got {_describe(details)}")
+    return details
 
 
 def _field_place(header: Mapping[str, Any]) -> int:
@@ -881,9 +913,9 @@ def encode_request(
         encoding: ``"raw"`` (every array as its bytes), ``"png"`` (rgb, uint16 depth and labels as
             lossless PNG; float32 depth raw) or ``"jpeg"`` (rgb as JPEG quality 95, lossy; depth and labels
             as with ``"png"``).
-        fields: the op's fields (``OP_FIELDS``): ``k``; ``place``, ``pose``, ``metadata``; ``entry_ids`` or
-            ``places``; and ``client`` for any op (``COMMON_FIELDS``). numpy values are accepted; a field
-            given as ``None`` is left out.
+        fields: the op's fields (``OP_FIELDS``): ``k``, ``stream``, ``details``; ``place``, ``pose``,
+            ``metadata``; ``entry_ids`` or ``places``; and ``client`` for any op (``COMMON_FIELDS``). numpy
+            values are accepted; a field given as ``None`` is left out.
 
     Raises:
         ValueError: naming the bad input (an unknown op or field, a bad value, a malformed array).

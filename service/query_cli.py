@@ -1,12 +1,20 @@
 """``vpr-query``: send frames to a running ``vpr-serve`` and print what it recognises.
 
     vpr-query data/tiny --condition night --camera left           # every frame of a dataset; Recall@1 at the end
+    vpr-query data/tiny --condition night --stream robot-1 --viz viz/   # one stream; draw each frame's match
     vpr-query --rgb a.png --depth a_depth.png --labels a_labels.png --intrinsics 160,160,159.5,119.5
     vpr-query --ping | --info | --stats
 
 Depth files are 16-bit PNGs in millimetres (0 = no reading); labels are 8-bit PNGs of class ids. A frame
 goes without labels when it has none (``--labels`` not given, an RGB-D-only dataset) or with
 ``--no-labels``: the server segments its RGB.
+
+For each frame of a dataset it prints the recognised place (``place`` of the reply: where the query's
+estimated pose puts it, else the best match's), whether the best match is verified (or why not), the
+confidence, the inliers and the translation of the estimated pose; ``--json`` prints one JSON line per
+frame with the whole reply. Recall@1 counts the recognised place. ``--stream NAME`` sends all frames as
+one stream (temporal consistency); ``--viz DIR`` asks for the verification details and draws each
+frame's best match to ``DIR/query-NNN.png`` (``vpr.runtime.viz``).
 Errors print ``vpr-query: error: <message>`` and exit 2 (no reply in time: exit 3).
 """
 
@@ -22,6 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from vpr.runtime.frame import Frame
 from vpr.runtime.readers import open_dataset
 from vpr.runtime.readers.cli import _values
 from vpr.service.client import Client, ServiceError
@@ -73,6 +82,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--timeout-ms", type=int, default=5000, help="wait this long for each reply")
     p.add_argument("--retries", type=int, default=2, help="re-send this many times after a timeout")
     p.add_argument("--json", action="store_true", help="print JSON lines")
+    p.add_argument("--stream", metavar="NAME", help="send all frames as one stream of this name (default: none)")
+    p.add_argument("--viz", type=Path, metavar="DIR", help="draw each frame's best match to DIR/query-NNN.png")
     args = p.parse_args(argv)
     try:
         with Client(args.connect, timeout_ms=args.timeout_ms, retries=args.retries) as c:
@@ -86,8 +97,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.dataset is None:
                 if not (args.rgb and args.depth and args.intrinsics):
                     p.error("give a DATASET, or --rgb, --depth and --intrinsics (and --labels)")
+                viz = _viz_module() if args.viz else None
                 rgb, depth, labels, intr = _files(args)
-                print(json.dumps(c.query(rgb, depth, intr, labels=labels, k=args.k)))
+                r = c.query(rgb, depth, intr, labels=labels, k=args.k, stream=args.stream, details=viz is not None)
+                print(json.dumps(r))
+                if viz is not None:
+                    _draw(viz, args.viz, 0, rgb, r, None)
                 return 0
             return _dataset(c, args)
     except TimeoutError as exc:
@@ -98,28 +113,86 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
 
+def _viz_module():
+    """``vpr.runtime.viz``, imported only for ``--viz``."""
+    try:
+        from vpr.runtime import viz
+    except ImportError as exc:
+        raise ValueError(f"--viz needs vpr.runtime.viz, which cannot be imported here: {exc}") from None
+    return viz
+
+
+def _draw(viz, folder: Path, n: int, query_rgb: np.ndarray, reply: dict, match_rgb: np.ndarray | None) -> Path:
+    """Draw a reply's best match to ``folder/query-NNN.png`` (without ``details``, from a server that does
+    not verify, the images bare). ``match_rgb``: the matched entry's frame, or None (a schematic)."""
+    out = folder / f"query-{n:03d}.png"
+    return viz.draw_match(out, query_rgb, reply.get("details"), match_rgb, viz.title_for(reply))
+
+
+def _fmt_frame(frame: Frame, r: dict) -> str:
+    """One text line per frame: the true place, the recognised one, verification, confidence, pose."""
+    m = frame.meta
+    best = r["matches"][0] if r["matches"] else None
+    place = r.get("place", best["place"] if best else None)
+    if r.get("verified"):
+        check = f"verified, {r.get('inliers', 0)} inliers"
+    else:
+        check = f"not verified ({r.get('reason') or '-'}), {r.get('inliers', 0)} inliers"
+    conf = r.get("confidence")
+    parts = [check, "confidence -" if conf is None else f"confidence {conf:.2f}"]
+    pose = r.get("pose")
+    if pose is not None:
+        parts.append("at " + ",".join(f"{float(v):.2f}" for v in (pose[0][3], pose[1][3], pose[2][3])))
+    else:
+        parts.append("no pose")
+    if best is not None:
+        parts.append(f"best entry {best['entry_id']} score {best['score']:.2f}")
+    stream = r.get("stream")
+    if stream is not None:
+        parts.append(f"stream {stream['name']} agreeing {stream['agreeing']}")
+    return f"{m.sequence}/{m.camera}/{m.index}: place {m.place} -> {place} ({'; '.join(parts)})"
+
+
 def _dataset(c: Client, args: argparse.Namespace) -> int:
-    ds = open_dataset(args.dataset)
+    viz = _viz_module() if args.viz else None
+    whole = open_dataset(args.dataset)  # --viz finds the matched map frames in all of it
+    ds = whole
     cond, cam, seq = _values(args.condition), _values(args.camera), _values(args.sequence)
     if cond is not None or cam is not None or seq is not None:
         ds = ds.select(conditions=cond, cameras=cam, sequences=seq)
-    hits, round_trips = [], []
-    for frame in ds:
+    hits, round_trips, verified = [], [], []
+    for n, frame in enumerate(ds):
         t0 = time.perf_counter()
         labels = None if args.no_labels else frame.labels
-        r = c.query(frame.rgb, frame.depth, frame.intrinsics.as_tuple(), labels=labels, k=args.k)
+        r = c.query(
+            frame.rgb,
+            frame.depth,
+            frame.intrinsics.as_tuple(),
+            labels=labels,
+            k=args.k,
+            stream=args.stream,
+            details=viz is not None,
+        )
         round_trips.append(1e3 * (time.perf_counter() - t0))
         best = r["matches"][0] if r["matches"] else None
+        place = r.get("place", best["place"] if best else None)  # an older server sends no "place"
+        verified.append(bool(r.get("verified")))
         if frame.meta.place >= 0 and best is not None:
-            hits.append(best["place"] == frame.meta.place)
+            hits.append(place == frame.meta.place)
+        if viz is not None:
+            found = viz.find_frame(whole, best["metadata"]) if best is not None else None
+            _draw(viz, args.viz, n, frame.rgb, r, None if found is None else found.rgb)
         if args.json:
-            print(json.dumps({"frame": frame.meta.index, "place": frame.meta.place, "best": best}))
+            result = {k: v for k, v in r.items() if k not in ("v", "ok", "id")}
+            m = frame.meta
+            line = {"frame": m.index, "sequence": m.sequence, "camera": m.camera, "place": m.place, "best": best}
+            print(json.dumps(line | {"reply": result}))
         else:
-            score = f"{best['place']} (score {best['score']:.2f})" if best else "-"
-            print(f"{frame.meta.sequence}/{frame.meta.camera}/{frame.meta.index}: place {frame.meta.place} -> {score}")
+            print(_fmt_frame(frame, r))
     summary = {
         "queries": len(round_trips),
         "recall@1": float(np.mean(hits)) if hits else None,
+        "verified": float(np.mean(verified)) if verified else None,
         "round_trip_ms_median": float(np.median(round_trips)) if round_trips else None,
     }
     print(

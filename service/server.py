@@ -1,7 +1,7 @@
 """``vpr-serve``: the ZeroMQ request/reply service (protocol: ``docs/protocol.md``).
 
     vpr-serve --db places.npz [--model model.onnx] [--segmenter seg.onnx [--class-map map.json]]
-              [--bind tcp://127.0.0.1:5555] [--workers 2]
+              [--bind tcp://127.0.0.1:5555] [--workers 2] [--no-verify]
     vpr-serve keys --out keys/ --name robot1        # a CURVE key pair (zmq.auth)
 
 A ROUTER front end (clients: REQ, or DEALER sending an empty delimiter frame first) feeds a pool of
@@ -19,6 +19,13 @@ A frame sent with labels is used as it is; a frame without them (RGB-D only) is 
 server's segmenter: the shipped one unless ``--segmenter`` names another (a user's own ONNX model plugs
 in with ``--class-map``, ``docs/segmenter.md``); ``--no-segmenter`` makes such frames an error
 (``no_labels``).
+
+Queries are verified geometrically against the matched entries' stored scene structure and re-ranked
+(``vpr.runtime.recognizer``): the reply says whether the best match is ``verified`` (or why not), the
+recognised ``place``, the query's pose and a calibrated ``confidence``; a query may name a ``stream``
+(one robot's consecutive frames) for temporal consistency. ``--no-verify`` turns verification off (the
+embedding alone). Enrolments keep the frame's scene structure (journaled with the entry), so they are
+verifiable after a restart and after ``save``.
 """
 
 from __future__ import annotations
@@ -43,15 +50,31 @@ from zmq.auth.thread import ThreadAuthenticator
 
 from vpr.runtime import default_db_path, default_model_path, default_segmenter_path
 from vpr.runtime.classes import class_table_json
+from vpr.runtime.confidence import StreamLimitError
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.placedb import UnknownEntryError
 from vpr.runtime.recognizer import STAGES, Recognizer
 from vpr.runtime.segmenter import Segmenter
+from vpr.runtime.verify import Structure
 from vpr.service import protocol as P
 from vpr.service.journal import DurableDB
 
 log = logging.getLogger("vpr.service")
 DEFAULT_BIND = "tcp://127.0.0.1:5555"
+#: The verification, localisation and confidence fields of a query reply, as ``Recognition.to_json`` has
+#: them (``docs/protocol.md``).
+QUERY_RESULT_FIELDS = (
+    "verified",
+    "reason",
+    "confidence",
+    "frame_confidence",
+    "inliers",
+    "relative_pose",
+    "pose",
+    "place",
+    "place_from",
+    "stream",
+)
 
 
 @dataclass(frozen=True)
@@ -64,6 +87,7 @@ class ServeConfig:
     curve_secret_file: Path | None = None  # the server's secret key file (zmq.auth format)
     curve_clients: Path | None = None  # folder of allowed client public keys (*.key)
     latency_window: int = 10_000  # requests kept for the stats percentiles
+    verify: bool = True  # geometric verification of query matches (False: the embedding alone, --no-verify)
 
 
 class Service:
@@ -75,7 +99,14 @@ class Service:
         self.config = config or ServeConfig()
         self.embedder, self.ddb, self.segmenter = embedder, db, segmenter
         # queries read the arrays that enroll/remove replace: the recogniser takes the journal's lock for them
-        self.recognizer = Recognizer(embedder, db.db, k=self.config.k, lock=db.lock, segmenter=segmenter)
+        self.recognizer = Recognizer(
+            embedder,
+            db.db,
+            k=self.config.k,
+            lock=db.lock,
+            segmenter=segmenter,
+            verify="model" if self.config.verify else None,
+        )
         self._lock = threading.Lock()
         self._counts: collections.Counter[str] = collections.Counter()
         self._latency: dict[str, collections.deque[float]] = {
@@ -114,14 +145,19 @@ class Service:
         return {"pong": True}
 
     def _op_info(self, req: P.Request, peer: str) -> dict:
+        with self.ddb.lock:
+            size, with_structure = len(self.ddb.db), int(self.ddb.db.has_structure.sum())
         return {
             "model_id": self.embedder.model_id,
             "embedding_dim": self.embedder.dim,
             "kmax": self.embedder.kmax,
             "classes": class_table_json(),
-            "db_size": len(self.ddb.db),
+            "db_size": size,
             "protocol": P.PROTOCOL_VERSION,
             "segmenter_id": None if self.segmenter is None else self.segmenter.info.model_id,
+            "verify": self.recognizer.verify_config is not None,
+            "confidence_calibrated": self.recognizer.confidence_model is not None,
+            "db_with_structure": with_structure,
         }
 
     def _need_labels(self, req: P.Request) -> None:
@@ -135,10 +171,13 @@ class Service:
         self._need_labels(req)
         if len(self.ddb.db) == 0:
             raise P.ProtocolError(P.NOT_FOUND, "the place database is empty: enroll frames first", req.id)
-        r = self.recognizer.recognize(req.frame, req.k)  # the database part under ddb.lock
+        try:  # the database part under ddb.lock
+            r = self.recognizer.recognize(req.frame, req.k, stream=req.stream)
+        except StreamLimitError as exc:  # a new stream while the most the recogniser keeps are live
+            raise P.ProtocolError(P.TOO_LARGE, str(exc), req.id) from None
         self._record(r.timings_ms)
         out = r.to_json()
-        return {
+        reply = {
             "matches": out["matches"],
             "calibrated": out["calibrated"],
             "timings": out["timings_ms"],
@@ -146,13 +185,24 @@ class Service:
             "dropped": out["dropped"],
             "labels_from": out["labels_from"],
         }
+        reply |= {key: out[key] for key in QUERY_RESULT_FIELDS}
+        if req.details:
+            reply["details"] = r.details_json()
+        return reply
 
     def _op_enroll(self, req: P.Request, peer: str) -> dict:
         self._need_labels(req)
         t0 = time.perf_counter()
-        e, _, timings, source = self.recognizer.embed(req.frame)
+        e, graph, timings, source = self.recognizer.embed(req.frame)
         client = str(req.header.get("client") or peer)
-        entry, duplicate = self.ddb.enroll(e, req.place, req.pose, req.metadata, request_key=f"{client}:{req.id!r}")
+        entry, duplicate = self.ddb.enroll(
+            e,
+            req.place,
+            req.pose,
+            req.metadata,
+            request_key=f"{client}:{req.id!r}",
+            structure=Structure.of_graph(graph),  # kept for verification, across restarts and saves
+        )
         timings["journal"] = 1e3 * (time.perf_counter() - t0) - sum(timings.values())
         return {
             "entry_id": entry,
@@ -332,6 +382,15 @@ def open_service(
     if not db.exists():
         log.info("%s does not exist: starting an empty database", db)
     ddb = DurableDB(db, embedder.model_id, embedder.dim)
+    unverifiable = len(ddb.db) - int(ddb.db.has_structure.sum())
+    if unverifiable and config.verify:
+        log.info(
+            "%d of the %d entries of %s keep no scene structure (enrolled without it, or a version-1 file): "
+            "their matches are unverifiable",
+            unverifiable,
+            len(ddb.db),
+            db,
+        )
     return Service(embedder, ddb, config, segmenter=seg)
 
 
@@ -360,6 +419,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--no-segmenter", action="store_true", help="load no segmenter: frames without labels get a no_labels error"
     )
+    p.add_argument(
+        "--no-verify",
+        action="store_true",
+        help='no geometric verification of query matches: the embedding alone (replies say reason "off")',
+    )
     p.add_argument("--bind", default=DEFAULT_BIND, help="ZeroMQ endpoint to bind")
     p.add_argument("--workers", type=int, default=ServeConfig.workers, help="worker threads")
     p.add_argument("--curve-secret-file", type=Path, help="server secret key file: turns on CURVE encryption")
@@ -368,7 +432,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     config = ServeConfig(
-        bind=args.bind, workers=args.workers, curve_secret_file=args.curve_secret_file, curve_clients=args.curve_clients
+        bind=args.bind,
+        workers=args.workers,
+        curve_secret_file=args.curve_secret_file,
+        curve_clients=args.curve_clients,
+        verify=not args.no_verify,
     )
     try:
         service = open_service(

@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 
 from vpr.runtime.placedb import PlaceDB
-from vpr.service.journal import HEADER, MAGIC, DurableDB, Journal, encode_record
+from vpr.runtime.verify import Structure
+from vpr.service.journal import HEADER, MAGIC, STRUCT_ARRAYS, DurableDB, Journal, encode_record
 
 D = 8
 MODEL = "gvpr-test"
@@ -489,3 +490,145 @@ def test_concurrent_enrolls(db_path: Path) -> None:
             assert again.db.places[rows].tolist() == [t] * 50
             assert [again.db.metadata[r] for r in rows] == [{"t": t, "i": i} for i in range(50)]
             np.testing.assert_allclose(again.db.embeddings[rows], vectors[t * 50 : t * 50 + 50], atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------- scene structure
+
+
+def structure_of(seed: int, n: int = 5) -> Structure:
+    """A scene structure of ``n`` blobs, the first without depth (NaN centre)."""
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(-5.0, 20.0, (n, 3)).astype(np.float32)
+    if n:
+        xyz[0] = np.nan
+    return Structure(
+        labels=rng.integers(0, 18, n).astype(np.uint8),
+        xyz=xyz,
+        areas=rng.integers(1, 5000, n).astype(np.int32),
+        boxes=rng.integers(-10, 300, (n, 4)).astype(np.int16),
+        image_size=(320, 240),
+    )
+
+
+def assert_same_structure(a: Structure | None, b: Structure | None) -> None:
+    assert a is not None and b is not None
+    for name in ("labels", "xyz", "areas", "boxes"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        np.testing.assert_array_equal(x, y)  # NaN where NaN
+    assert a.image_size == b.image_size
+
+
+def test_an_enrolled_structure_survives_replay_and_compaction(db_path: Path) -> None:
+    v = unit_vectors(5)
+    structures = [structure_of(0), None, structure_of(2, n=0), structure_of(3, n=40)]
+    given = structure_of(0)
+    with DurableDB(db_path, MODEL, D) as ddb:
+        for i, s in enumerate(structures):
+            assert ddb.enroll(v[i], i, structure=s if i else given) == (i, False)
+        given.xyz[:] = 0.0  # the database keeps a copy, not the caller's arrays
+        assert ddb.db.has_structure.tolist() == [True, False, True, True]
+        assert_same_structure(ddb.db.structures([0])[0], structures[0])
+    records = list(Journal.replay(journal_of(db_path)))
+    arrays = records[0][1]
+    assert {name: arrays[name].dtype for name in STRUCT_ARRAYS} == STRUCT_ARRAYS  # the documented dtypes
+    assert arrays["struct_xyz"].shape == (5, 3) and arrays["struct_image_size"].tolist() == [320, 240]
+    assert not set(STRUCT_ARRAYS) & set(records[1][1])  # no structure, no structure arrays
+
+    def check(db: PlaceDB) -> None:
+        assert db.has_structure.tolist()[:4] == [True, False, True, True]
+        got = db.structures([0, 1, 2, 3])
+        assert got[1] is None
+        for i in (0, 2, 3):
+            assert_same_structure(got[i], structures[i])
+
+    with DurableDB(db_path, MODEL, D) as again:  # journal replay
+        assert again.replayed == 4
+        check(again.db)
+        again.save()  # compaction: the structures go into places.npz
+        assert len(list(Journal.replay(journal_of(db_path)))) == 0
+        again.enroll(v[4], 4, structure=structure_of(4))
+    check(PlaceDB.load(db_path))
+    with DurableDB(db_path, MODEL, D) as third:  # the file, then the journal on top
+        assert third.skipped == 0 and third.replayed == 1
+        check(third.db)
+        assert third.db.has_structure.tolist() == [True, False, True, True, True]
+        assert_same_structure(third.db.structures([4])[0], structure_of(4))
+
+
+def test_an_old_enroll_record_without_structure_still_replays(db_path: Path) -> None:
+    """Journals written before enrolments kept their structure: the entry comes back without one."""
+    v = unit_vectors(2)
+    old = {"op": "enroll", "model_id": MODEL, "entry_id": 0, "place": 3, "metadata": {"old": True}}
+    old["request_key"] = "c:1"
+    with Journal(journal_of(db_path)) as j:
+        j.append(old, {"embedding": v[0], "pose": pose_of(1)})
+    with DurableDB(db_path, MODEL, D) as ddb:
+        assert ddb.replayed == 1 and len(ddb) == 1
+        assert ddb.db.has_structure.tolist() == [False] and ddb.db.structures([0]) == [None]
+        assert ddb.db.metadata == [{"old": True}] and ddb.db.has_pose.tolist() == [True]
+        assert ddb.enroll(v[0], 3, request_key="c:1") == (0, True)  # its request key is remembered
+        assert ddb.enroll(v[1], 4, structure=structure_of(1)) == (1, False)
+        ddb.save()
+    with DurableDB(db_path, MODEL, D) as again:
+        assert again.db.has_structure.tolist() == [False, True]
+        assert_same_structure(again.db.structures([1])[0], structure_of(1))
+
+
+def test_a_record_with_part_of_a_structure_is_refused(db_path: Path) -> None:
+    rec = {"op": "enroll", "model_id": MODEL, "entry_id": 0, "place": 0, "metadata": {}, "request_key": None}
+    with Journal(journal_of(db_path)) as j:
+        j.append(rec, {"embedding": unit_vectors(1)[0], "struct_labels": np.zeros(3, np.uint8)})
+    with pytest.raises(ValueError, match=r"byte offset 0 .*struct_labels but not struct_xyz"):
+        DurableDB(db_path, MODEL, D)
+    journal_of(db_path).unlink()
+    arrays = {"embedding": unit_vectors(1)[0]} | {
+        "struct_labels": np.zeros(3, np.uint8),
+        "struct_xyz": np.zeros((2, 3), np.float32),  # 2 centres for 3 blobs
+        "struct_areas": np.ones(3, np.int32),
+        "struct_boxes": np.zeros((3, 4), np.int16),
+        "struct_image_size": np.array([8, 6], np.int32),
+    }
+    with Journal(journal_of(db_path)) as j:
+        j.append(rec, arrays)
+    with pytest.raises(ValueError, match="structure arrays disagree"):
+        DurableDB(db_path, MODEL, D)
+
+
+def test_an_invalid_structure_is_refused_before_journaling(db_path: Path) -> None:
+    journal = journal_of(db_path)
+    v = unit_vectors(1)[0]
+    good = structure_of(0)
+
+    def changed(**kw) -> Structure:
+        fields = {"labels": good.labels, "xyz": good.xyz, "areas": good.areas, "boxes": good.boxes}
+        fields |= {"image_size": good.image_size} | kw
+        return Structure(**fields)
+
+    inf_xyz = good.xyz.copy()
+    inf_xyz[1, 2] = np.inf
+    with DurableDB(db_path, MODEL, D) as ddb:
+        ddb.enroll(v, 0, structure=good)
+        size = journal.stat().st_size
+        bad = [
+            ("blobs", "a vpr.runtime.verify.Structure or None"),
+            ({"labels": [1]}, "a vpr.runtime.verify.Structure or None"),
+            (changed(xyz=inf_xyz), "infinite"),
+            (changed(xyz=good.xyz.astype(np.float64) * 1e300), "infinite"),  # overflows float32
+            (changed(labels=good.labels.astype(np.int64) + 300), "outside uint8"),
+            (changed(boxes=good.boxes.astype(np.int32) * 1000), "outside int16"),
+            (changed(areas=good.areas.astype(np.float32)), "must be integers"),
+            (changed(image_size=(320.5, 240)), "image_size"),
+            (changed(image_size=(320, 240, 3)), "image_size"),
+            (changed(image_size=(-1, 240)), "non-negative"),
+        ]
+        for structure, message in bad:
+            with pytest.raises(ValueError, match=message):
+                ddb.enroll(v, 0, structure=structure)
+        assert journal.stat().st_size == size and len(ddb) == 1
+        # wider dtypes holding representable values are stored in the file's dtypes
+        wide = changed(labels=good.labels.astype(np.int64), xyz=good.xyz.astype(np.float64))
+        assert ddb.enroll(v, 0, structure=wide) == (1, False)
+        stored = ddb.db.structures([1])[0]
+        assert stored.labels.dtype == np.uint8 and stored.xyz.dtype == np.float32
+        assert_same_structure(stored, good)

@@ -18,6 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from vpr.runtime.classes import NUM_CLASSES
+from vpr.runtime.confidence import StreamConfig
 from vpr.runtime.frame import Intrinsics
 from vpr.service import protocol as P
 
@@ -143,6 +144,11 @@ def _assert_valid(req: P.Request) -> None:
     assert req.op in P.OPS
     assert isinstance(req.id, str | int) and not isinstance(req.id, bool)
     assert 1 <= req.k <= P.DEFAULT_LIMITS.max_k
+    assert isinstance(req.details, bool)
+    if req.op == "query":
+        assert req.stream is None or (isinstance(req.stream, str) and 1 <= len(req.stream) <= P.MAX_STREAM_LENGTH)
+    else:
+        assert req.stream is None and req.details is False
     if req.op not in P.FRAME_OPS:
         assert req.frame is None
         return
@@ -290,6 +296,25 @@ def test_unknown_fields_are_ignored_and_null_optional_fields_are_absent():
     assert P.decode_request([ping.encode()]).op == "ping"
 
 
+def test_a_query_names_a_stream_and_asks_for_details():
+    req = P.decode_request(_query(stream="robot-1", details=True))
+    assert (req.stream, req.details) == ("robot-1", True)
+    header = json.loads(_query(stream="r", details=False)[0])
+    assert header["stream"] == "r" and header["details"] is False
+    req = P.decode_request(_query())
+    assert (req.stream, req.details) == (None, False)
+    assert "stream" not in json.loads(_query()[0]) and "details" not in json.loads(_query(details=None)[0])
+    req = P.decode_request(_with_header(_query(), stream=None, details=None))  # null counts as absent
+    assert (req.stream, req.details) == (None, False)
+    longest = "é" * P.MAX_STREAM_LENGTH  # characters, not bytes
+    assert P.decode_request(_query(stream=longest)).stream == longest
+    assert P.MAX_STREAM_LENGTH == StreamConfig().max_name_length == 64  # the recogniser's limit
+    # a field of another op is ignored
+    enroll = P.encode_request("enroll", 1, rgb=_rgb(), depth=_depth_mm(), intrinsics=INTR, place=2)
+    req = P.decode_request(_with_header(enroll, stream="x" * 100, details="yes"))
+    assert (req.op, req.stream, req.details) == ("enroll", None, False)
+
+
 def test_the_worked_example_in_the_doc_is_what_encode_request_makes():
     rgb = np.array([[[255, 0, 0], [0, 255, 0], [0, 0, 255]], [[255, 255, 255], [0, 0, 0], [128, 128, 128]]], np.uint8)
     depth = np.array([[1000, 2500, 0], [65535, 1, 300]], np.uint16)
@@ -356,6 +381,10 @@ def test_the_python_client_in_the_doc_speaks_the_protocol():
         ({"op": "query", "intrinsics": [0, 1, 2, 3]}, "fx must be > 0"),
         ({"op": "query", "intrinsics": [1, 1, float("nan"), 3]}, "cx must be a finite number"),
         ({"op": "query", "k": 0}, "'k' must be an integer from 1 to 100"),
+        ({"op": "query", "stream": "s" * 65}, "'stream' is a string of 65 characters"),
+        ({"op": "query", "stream": 7}, "'stream' must be a non-empty string"),
+        ({"op": "query", "details": "yes"}, "'details' must be true or false"),
+        ({"op": "enroll", "place": 1, "stream": "r1"}, "got 'stream'"),
         ({"op": "query", "encoding": "webp"}, "encoding must be one of"),
         ({"op": "enroll"}, "enroll needs 'place'"),
         ({"op": "enroll", "place": 1, "metadata": {"x": float("nan")}}, "metadata.x is nan"),
@@ -429,6 +458,12 @@ ERROR_CASES = [
     ([b'{"v": 1, "op": "PING", "id": "a"}'], None, P.UNKNOWN_OP, "unknown op 'PING'", "a"),
     (_with_header(RAW, k=0), None, P.BAD_FIELD, "'k' must be an integer from 1 to 100", "q1"),
     (_with_header(RAW, k="5"), None, P.BAD_FIELD, "'k' must be an integer", "q1"),
+    (_with_header(RAW, stream=5), None, P.BAD_FIELD, "'stream' must be a non-empty string", "q1"),
+    (_with_header(RAW, stream=""), None, P.BAD_FIELD, "'stream' must be a non-empty string", "q1"),
+    (_with_header(RAW, stream=["a"]), None, P.BAD_FIELD, "'stream' must be a non-empty string", "q1"),
+    (_with_header(RAW, stream="s" * 65), None, P.BAD_FIELD, "'stream' is a string of 65 characters", "q1"),
+    (_with_header(RAW, details="yes"), None, P.BAD_FIELD, "'details' must be true or false", "q1"),
+    (_with_header(RAW, details=1), None, P.BAD_FIELD, "'details' must be true or false, got the integer 1", "q1"),
     (_with_header(RAW, intrinsics=...), None, P.BAD_FIELD, "needs 'intrinsics'", "q1"),
     (_with_header(RAW, intrinsics=[1, 2, 3]), None, P.BAD_FIELD, "'intrinsics' must be a list of 4 numbers", "q1"),
     (_with_header(RAW, intrinsics=[1, -2, 3, 4]), None, P.BAD_FIELD, "'intrinsics' fy must be > 0", "q1"),
@@ -749,6 +784,8 @@ HEADER_KEYS = [
     "id",
     "client",
     "k",
+    "stream",
+    "details",
     "place",
     "pose",
     "metadata",
@@ -801,6 +838,10 @@ FIELD_VALUES = JSON_VALUES | st.sampled_from(
         "rgb",
         "depth",
         "labels",
+        "robot-1",
+        "s" * 64,
+        "s" * 65,
+        True,
         [1.0, 1.0, 1.0, 1.0],
         [0.0, 1.0, 1.0, 1.0],
         [1e308, 1e308, -1e308, 1.0],

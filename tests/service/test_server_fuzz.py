@@ -76,7 +76,9 @@ def test_random_bytes(served, junk):
 
 @SETTINGS
 @given(
-    field=st.sampled_from(["v", "op", "id", "arrays", "intrinsics", "k", "place", "client", "metadata"]),
+    field=st.sampled_from(
+        ["v", "op", "id", "arrays", "intrinsics", "k", "stream", "details", "place", "client", "metadata"]
+    ),
     value=JSON,
 )
 def test_a_header_field_replaced_by_any_json(served, field, value):
