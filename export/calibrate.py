@@ -6,11 +6,13 @@ the model file.
 The map (``--map-condition``/``--map-camera``/``--map-sequence``) is enrolled in memory with its scene
 structure and poses; every other traversal and camera of ``DATASET`` (or those of ``--query-*``) is
 queried against it through ``Recognizer``, each traversal and camera as one stream in route order, as a
-robot would send it. The frame confidence (``vpr.runtime.confidence.FRAME_FEATURES``) is a logistic fit
-of "the recognised place is the query's place" on the features of every query; the stream confidence a
-second fit on the stream features that the fitted frame confidence gives along each stream. Both, with
-the verification configuration used, go into the model's metadata under ``verification`` (the
-embedding weights and so the model id are unchanged: databases built with the model stay valid).
+robot would send it. Three logistic fits (``vpr.runtime.confidence``): the location factor on
+``FRAME_FEATURES`` of every query (right: the estimated position within ``rival_m`` of the true one, or,
+without a pose, the right place), the border factor on the place margin of the queries located right
+(right: the place label), then, with those, every traversal sent again as one stream for the stream
+location factor on ``STREAM_FEATURES``. All three, with the verification configuration used, go into
+the model's metadata under ``verification`` (the embedding weights and so the model id are unchanged:
+databases built with the model stay valid).
 
 Calibrate on a world that neither the model nor the segmenter was trained on, and evaluate on yet
 another. Labels follow ``vpr-db`` (``--labels``, ``--segmenter``, ``--class-map``).
@@ -91,29 +93,47 @@ def calibrate(
     if not len(db):
         raise ValueError("none of the map frames has a place label")
 
-    def run(streams: bool) -> tuple[list[dict], np.ndarray]:
-        rows, right = [], []
+    rival_m = ConfidenceModel(frame=(0.0,) * len(FRAME_FEATURES)).rival_m
+
+    def run(streams: bool) -> list[dict]:
+        rows = []
         for seq, cam in sets:
             name = f"{seq}/{cam}"
             part = queries.select(sequences={seq}, cameras={cam})
             for frame in tqdm(part, desc=name + (" (stream)" if streams else ""), disable=not progress):
-                if frame.meta.place >= 0:
-                    r = rec.recognize(frame, stream=name if streams else None)
-                    rows.append(r.stream_features if streams else r.confidence_features)
-                    right.append(r.place == frame.meta.place)
-        return rows, np.array(right)
+                if frame.meta.place < 0:
+                    continue
+                r = rec.recognize(frame, stream=name if streams else None)
+                right = r.place == frame.meta.place
+                if r.pose is not None and frame.pose is not None:  # where it says it is, whatever the label
+                    located = bool(np.linalg.norm(r.pose[:3, 3] - frame.pose[:3, 3]) <= rival_m)
+                else:
+                    located = right
+                margin = r.confidence_features["place_margin_m"]
+                rows.append({"x": r.stream_features if streams else r.confidence_features, "located": located,
+                             "right": right, "margin": margin})  # fmt: skip
+        return rows
 
-    # 1. the frame confidence, from every query on its own
-    rows, y = run(streams=False)
+    # 1. the location and border factors, from every query on its own
+    rows = run(streams=False)
     if len(rows) < 10:
         raise ValueError(f"only {len(rows)} labelled query frames: too few to calibrate on")
-    x = np.array([[row[f] for f in FRAME_FEATURES] for row in rows])
-    rec.confidence_model = ConfidenceModel(frame=tuple(float(w) for w in fit_logistic(x, y, L2)))
-    # 2. the stream confidence, from the queries sent as streams with that frame confidence (which the
+    x = np.array([[row["x"][f] for f in FRAME_FEATURES] for row in rows])
+    frame = fit_logistic(x, [row["located"] for row in rows], L2)
+    on_pose = [row for row in rows if row["margin"] is not None and row["located"]]
+    border = None
+    if len({row["right"] for row in on_pose}) == 2:  # some labels right and some wrong: something to fit
+        xb = np.array([[1.0, row["margin"]] for row in on_pose])
+        border = tuple(float(w) for w in fit_logistic(xb, [row["right"] for row in on_pose], L2))
+    rec.confidence_model = ConfidenceModel(frame=tuple(float(w) for w in frame), border=border, rival_m=rival_m)
+    # 2. the stream location factor, from the queries sent as streams with that frame confidence (which the
     # streams' ranking prior and agreement features use)
-    srows, sy = run(streams=True)
-    xs = np.array([[row[f] for f in STREAM_FEATURES] for row in srows])
-    model_conf = replace(rec.confidence_model, stream=tuple(float(w) for w in fit_logistic(xs, sy, L2)))
+    srows = run(streams=True)
+    xs = np.array([[row["x"][f] for f in STREAM_FEATURES] for row in srows])
+    stream = fit_logistic(xs, [row["located"] for row in srows], L2)
+    model_conf = replace(rec.confidence_model, stream=tuple(float(w) for w in stream))
+    y = np.array([row["right"] for row in rows])
+    sy = np.array([row["right"] for row in srows])
 
     meta = dict(embedder.info.raw)
     meta["verification"] = {

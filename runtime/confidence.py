@@ -1,30 +1,34 @@
 """How sure a recognition is: a calibrated confidence from geometric support, and streams of frames.
 
-**Per frame.** After geometric verification (``vpr.runtime.verify``) re-ranks the candidates, the best
-one's confidence is a logistic model of ``FRAME_FEATURES``:
+The confidence that the recognised ``place`` is right is the product of two calibrated probabilities:
 
-- ``similarity``: its embedding similarity; ``support``: its geometric support (inlier weight);
-  ``log_inliers``: ``log(1 + inliers)``; ``verified``: 1 if it passed the geometric check;
-- ``rival``: the ranking key (``support + similarity_weight * similarity``) of the best candidate
-  *elsewhere*: one whose estimated query position is more than ``rival_m`` from the best one's (or, without
-  poses, one of another place). Two far-apart places that both explain the query make it ambiguous, the
-  ratio test of local-feature matching applied to places;
-- ``place_margin_m``: how far the query's estimated position is from the border of its place: the distance
-  to the nearest map entry of another place minus that to the nearest entry of the recognised place,
-  clipped to ``[0, MARGIN_CLIP_M]`` (0 without poses, the cautious value). A query 20 cm from a place
-  border is found in the right spot but may carry the neighbour's label.
+- **location**: that the query is where the best verified match says (within ``rival_m`` of its estimated
+  position), a logistic model of ``FRAME_FEATURES`` of the re-ranked best candidate (``vpr.runtime.verify``):
+  ``similarity`` (embedding), ``support`` (inlier weight), ``log_inliers`` (``log(1 + inliers)``),
+  ``verified`` (1 if it passed the geometric check) and ``rival``, the ranking key (``support +
+  similarity_weight * similarity``) of the best candidate *elsewhere*: one whose estimated query position
+  is more than ``rival_m`` from the best one's (or, without poses, one of another place). Two far-apart
+  places that both explain the query make it ambiguous, the ratio test of local-feature matching applied
+  to places;
+- **border**: where the place comes from the pose, that it is the right side of a place border, a
+  logistic model of ``place_margin_m``: the distance from the estimated position to the nearest map
+  entry of another place minus that to the nearest entry of the recognised place, clipped to
+  ``[0, MARGIN_CLIP_M]``. A robot 20 cm from a border is in the right spot either way, but a 0.3 m pose
+  error decides which label it gets. Where the place is the best match's (no pose), this factor is 1.
 
-**Streams.** A robot sends consecutive frames. A stream remembers its last ``history`` answers; an
-estimate *agrees* with an earlier one when their world positions are within ``gate_m + step_m * lag``
-(``lag`` frames apart), or, without poses, when they name the same place. Two uses:
+**Streams.** A robot sends consecutive frames. A stream remembers its last ``history`` answers (position,
+place, location confidence); an estimate *agrees* with an earlier answer when their world positions are
+within ``gate_m + step_m * lag`` (``lag`` frames apart), or, without poses, when they name the same place.
+Two uses:
 
 - a *prior* on the ranking: each candidate that agrees with an earlier answer the stream was sure of
-  (confidence above one half) gains ``bonus * confidence`` of that answer, the best such, on its ranking
-  key, so that a frame whose best-looking candidate is an aliased place elsewhere keeps to the robot's
-  track (a filter over place hypotheses, in its simplest form);
-- the stream confidence, a logistic model of ``STREAM_FEATURES``: the frame's confidence (as a logit),
-  the number of agreeing earlier frames and the best agreeing one's logit. A wrong place rarely agrees
-  with the frames before it; a right one usually does.
+  (location confidence above one half) gains ``bonus * confidence`` of that answer, the best such, on its
+  ranking key, so that a frame whose best-looking candidate is an aliased place elsewhere keeps to the
+  robot's track (a filter over place hypotheses, in its simplest form);
+- the stream's location confidence, a logistic model of ``STREAM_FEATURES``: the frame's location
+  confidence (as a logit), the number of agreeing earlier answers and the best agreeing one's logit, and
+  the summed logits of the earlier *confident* answers it disagrees with (a jump away from a track the
+  stream was sure of). It replaces the frame's location factor; the border factor stays.
 
 The weights are fitted on validation data (``vpr-calibrate``) and stored in the model's metadata under
 ``verification`` (``docs/graph-contract.md``); a model without them reports no confidence (None).
@@ -42,9 +46,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-FRAME_FEATURES = ("bias", "similarity", "support", "log_inliers", "verified", "rival", "place_margin_m")
-STREAM_FEATURES = ("bias", "frame_logit", "agreeing", "agreeing_logit")
-MARGIN_CLIP_M = 3.0
+FRAME_FEATURES = ("bias", "similarity", "support", "log_inliers", "verified", "rival")
+STREAM_FEATURES = ("bias", "frame_logit", "agreeing", "agreeing_logit", "disagreeing_logit")
+BORDER_FEATURES = ("bias", "place_margin_m")
+MARGIN_CLIP_M = 2.0  # well beyond the pose error of a verified match (median ~0.3 m)
 _LOGIT_CLIP = 12.0
 
 
@@ -60,27 +65,41 @@ def logit(p: float) -> float:
 
 @dataclass(frozen=True)
 class ConfidenceModel:
-    """Logistic weights over ``FRAME_FEATURES`` and ``STREAM_FEATURES`` (module docstring)."""
+    """Logistic weights over ``FRAME_FEATURES``, ``STREAM_FEATURES`` and ``BORDER_FEATURES`` (module
+    docstring)."""
 
     frame: tuple[float, ...]
     stream: tuple[float, ...] | None = None
+    border: tuple[float, ...] | None = None
     rival_m: float = 5.0
 
     def __post_init__(self) -> None:
-        if len(self.frame) != len(FRAME_FEATURES):
-            raise ValueError(f"frame weights must be {len(FRAME_FEATURES)} numbers ({', '.join(FRAME_FEATURES)})")
-        if self.stream is not None and len(self.stream) != len(STREAM_FEATURES):
-            raise ValueError(f"stream weights must be {len(STREAM_FEATURES)} numbers ({', '.join(STREAM_FEATURES)})")
-        if not all(math.isfinite(w) for w in (*self.frame, *(self.stream or ()))):
-            raise ValueError("confidence weights must be finite")
+        for name, names in (("frame", FRAME_FEATURES), ("stream", STREAM_FEATURES), ("border", BORDER_FEATURES)):
+            w = getattr(self, name)
+            if w is None:
+                continue
+            if len(w) != len(names):
+                raise ValueError(f"{name} weights must be {len(names)} numbers ({', '.join(names)})")
+            if not all(math.isfinite(v) for v in w):
+                raise ValueError(f"{name} weights must be finite")
 
-    def frame_confidence(self, x: dict[str, float]) -> float:
-        return _sigmoid(sum(w * x[f] for w, f in zip(self.frame, FRAME_FEATURES, strict=True)))
+    @staticmethod
+    def _p(weights: tuple[float, ...], names: tuple[str, ...], x: dict[str, float]) -> float:
+        return _sigmoid(sum(w * x[f] for w, f in zip(weights, names, strict=True)))
 
-    def stream_confidence(self, x: dict[str, float]) -> float | None:
-        if self.stream is None:
-            return None
-        return _sigmoid(sum(w * x[f] for w, f in zip(self.stream, STREAM_FEATURES, strict=True)))
+    def location(self, x: dict[str, float]) -> float:
+        """P(the query is where the best match says) from ``FRAME_FEATURES``."""
+        return self._p(self.frame, FRAME_FEATURES, x)
+
+    def stream_location(self, x: dict[str, float]) -> float | None:
+        """The same from ``STREAM_FEATURES`` (None without stream weights)."""
+        return None if self.stream is None else self._p(self.stream, STREAM_FEATURES, x)
+
+    def border_probability(self, margin_m: float | None) -> float:
+        """P(the place label is right | the location is): 1 where the place is not from a pose (None)."""
+        if margin_m is None or self.border is None:
+            return 1.0
+        return self._p(self.border, BORDER_FEATURES, {"bias": 1.0, "place_margin_m": margin_m})
 
     def to_json(self) -> dict:
         return {
@@ -88,23 +107,25 @@ class ConfidenceModel:
             "frame": list(self.frame),
             "stream_features": list(STREAM_FEATURES),
             "stream": None if self.stream is None else list(self.stream),
+            "border_features": list(BORDER_FEATURES),
+            "border": None if self.border is None else list(self.border),
             "rival_m": self.rival_m,
         }
 
     @classmethod
     def from_json(cls, obj: dict) -> ConfidenceModel:
-        if list(obj.get("frame_features", [])) != list(FRAME_FEATURES):
-            raise ValueError(
-                f"the model's confidence uses features {obj.get('frame_features')}, this runtime "
-                f"{list(FRAME_FEATURES)}: run vpr-calibrate again"
-            )
-        stream = obj.get("stream")
-        if stream is not None and list(obj.get("stream_features", [])) != list(STREAM_FEATURES):
-            raise ValueError("the model's stream confidence uses other features: run vpr-calibrate again")
+        for key, names in (("frame", FRAME_FEATURES), ("stream", STREAM_FEATURES), ("border", BORDER_FEATURES)):
+            if obj.get(key) is not None and list(obj.get(f"{key}_features", [])) != list(names):
+                raise ValueError(
+                    f"the model's {key} confidence uses features {obj.get(f'{key}_features')}, this runtime "
+                    f"{list(names)}: run vpr-calibrate again"
+                )
+
+        def weights(key: str) -> tuple[float, ...] | None:
+            return None if obj.get(key) is None else tuple(float(w) for w in obj[key])
+
         return cls(
-            frame=tuple(float(w) for w in obj["frame"]),
-            stream=None if stream is None else tuple(float(w) for w in stream),
-            rival_m=float(obj.get("rival_m", 5.0)),
+            frame=weights("frame"), stream=weights("stream"), border=weights("border"), rival_m=float(obj["rival_m"])
         )
 
 
@@ -119,7 +140,7 @@ class StreamConfig:
     max_streams: int = 256  # live streams at most; a new one beyond this is refused until one expires
     max_name_length: int = 64
     ttl_s: float = 60.0  # a stream not heard from for this long starts afresh
-    history: int = 4
+    history: int = 6
     gate_m: float = 3.0
     step_m: float = 2.0  # how far the camera may move per frame
     bonus: float = 2.0  # added to the ranking key of a candidate that agrees with a confident earlier answer
@@ -144,6 +165,13 @@ class _Stream:
     seen: float
     frames: int = 0
     answers: deque = field(default_factory=deque)
+
+
+def _agree(position: np.ndarray | None, place: int, a: _Answer, lag: int, cfg: StreamConfig) -> bool:
+    """Whether an estimate agrees with an answer ``lag`` frames earlier (module docstring)."""
+    if position is not None and a.position is not None:
+        return float(np.linalg.norm(position - a.position)) <= cfg.gate_m + cfg.step_m * lag
+    return place == a.place
 
 
 class Streams:
@@ -199,17 +227,13 @@ class Streams:
         for lag, a in answers:
             weight = cfg.bonus * _sigmoid(a.logit)
             for i, (p, place) in enumerate(zip(positions, places, strict=True)):
-                if p is not None and a.position is not None:
-                    ok = float(np.linalg.norm(p - a.position)) <= cfg.gate_m + cfg.step_m * lag
-                else:
-                    ok = place == a.place
-                if ok:
+                if _agree(p, place, a, lag, cfg):
                     bonus[i] = max(bonus[i], weight)
         return bonus
 
     def observe(self, name: str, position: np.ndarray | None, place: int, frame_logit: float) -> dict[str, float]:
-        """Record this frame's answer in stream ``name`` and return the stream features (``STREAM_FEATURES``
-        but the bias) comparing it with the stream's earlier answers."""
+        """Record this frame's answer in stream ``name`` and return the stream features comparing it with
+        the stream's earlier answers (``STREAM_FEATURES`` but the bias and the frame's place margin)."""
         if not isinstance(name, str) or not name or len(name) > self.config.max_name_length:
             self.check_name(name)  # raises, saying why
         cfg = self.config
@@ -224,20 +248,22 @@ class Streams:
                 self._streams[name] = s
             else:
                 self._streams.move_to_end(name)
-            agreeing, best = 0, -_LOGIT_CLIP
+            agreeing, against, best = 0, 0.0, -_LOGIT_CLIP
             for a in s.answers:
-                lag = s.frames - a.frame
-                if position is not None and a.position is not None:
-                    ok = float(np.linalg.norm(position - a.position)) <= cfg.gate_m + cfg.step_m * lag
-                else:
-                    ok = a.place == place
-                if ok:
+                if _agree(position, place, a, s.frames - a.frame, cfg):
                     agreeing += 1
                     best = max(best, a.logit)
+                elif a.logit > 0:
+                    against += a.logit
             s.answers.append(_Answer(s.frames, None if position is None else np.array(position), place, frame_logit))
             s.frames += 1
             s.seen = now
-        return {"frame_logit": frame_logit, "agreeing": float(agreeing), "agreeing_logit": best if agreeing else 0.0}
+        return {
+            "frame_logit": frame_logit,
+            "agreeing": float(agreeing),
+            "agreeing_logit": best if agreeing else 0.0,
+            "disagreeing_logit": against,
+        }
 
     def _expire(self, now: float) -> None:
         while self._streams:

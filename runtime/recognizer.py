@@ -77,7 +77,8 @@ class Recognition:
     confidence: float | None = None  # P(place is right): the stream's where a stream was named
     frame_confidence: float | None = None  # the same from this frame alone
     stream: dict | None = None  # {"name", "agreeing"} where a stream was named
-    confidence_features: dict | None = field(default=None, repr=False)  # ``confidence.FRAME_FEATURES``
+    # ``confidence.FRAME_FEATURES`` and ``place_margin_m`` (None where the place is not from a pose)
+    confidence_features: dict | None = field(default=None, repr=False)
     stream_features: dict | None = field(default=None, repr=False)  # ``confidence.STREAM_FEATURES``
     query_structure: Structure | None = field(default=None, repr=False)  # the query's blobs
     match_structure: Structure | None = field(default=None, repr=False)  # the best match's blobs
@@ -283,7 +284,7 @@ class Recognizer:
         best, v = matches[0], verifications[0]
         rel = v.relative_pose if v.verified else None
         pose = best.pose @ rel if rel is not None and best.pose is not None else None
-        place, place_from, margin = best.place, "match", 0.0
+        place, place_from, margin = best.place, "match", None
         if pose is not None:
             with self._lock:
                 at = self.db.place_at(pose[:3, 3])
@@ -316,18 +317,18 @@ class Recognizer:
             "log_inliers": float(np.log1p(v.inliers)),
             "verified": float(v.verified),
             "rival": rival,
-            "place_margin_m": margin,
         }
-        out["confidence_features"] = x
-        conf = cm.frame_confidence(x) if cm is not None else None
-        out["frame_confidence"] = out["confidence"] = conf
+        out["confidence_features"] = x | {"place_margin_m": margin}
+        location = cm.location(x) if cm is not None else None
+        border = cm.border_probability(margin) if cm is not None else 1.0
+        out["frame_confidence"] = out["confidence"] = None if location is None else location * border
         if stream is not None:
-            frame_logit = logit(conf) if conf is not None else 0.0
+            frame_logit = logit(location) if location is not None else 0.0
             sx = self.streams.observe(stream, None if pose is None else pose[:3, 3], place, frame_logit)
             out["stream_features"] = sx = {"bias": 1.0, **sx}
-            sc = cm.stream_confidence(sx) if cm is not None else None
-            if sc is not None:
-                out["confidence"] = sc
+            stream_location = cm.stream_location(sx) if cm is not None else None
+            if stream_location is not None:
+                out["confidence"] = stream_location * border
             out["stream"] = {"name": stream, "agreeing": int(sx["agreeing"])}
         return out
 

@@ -33,6 +33,7 @@ def test_consecutive_answers_on_a_track_agree_and_a_jump_does_not():
     assert x["agreeing"] == 2  # 3 m from the first answer, 2 frames back: within 3 + 2 * 2
     x = s.observe("r1", np.array([80.0, 0, 0]), 7, 3.0)  # an aliased place elsewhere
     assert x["agreeing"] == 0 and x["agreeing_logit"] == 0.0
+    assert x["disagreeing_logit"] == 2.0 + 1.0 + 0.5  # away from three confident answers
     # another stream knows nothing of r1
     assert s.observe("r2", np.array([1.5, 0, 0]), 0, 1.0)["agreeing"] == 0
     # without positions, the same place agrees
@@ -87,14 +88,19 @@ def test_prior_favours_candidates_on_the_track_of_confident_answers():
 
 
 def test_confidence_model_round_trip_and_checks():
-    m = ConfidenceModel(frame=tuple(range(len(FRAME_FEATURES))), stream=(0.0, 1.0, 0.5, 0.2))
+    m = ConfidenceModel(frame=tuple(range(len(FRAME_FEATURES))), stream=(0.0, 1.0, 0.5, 0.2, -1.0), border=(-1.0, 4.0))
     assert ConfidenceModel.from_json(m.to_json()) == m
     x = dict.fromkeys(FRAME_FEATURES, 0.0) | {"bias": 1.0}
-    assert m.frame_confidence(x) == pytest.approx(1 / (1 + np.exp(-0.0)))
-    sx = dict.fromkeys(STREAM_FEATURES, 1.0)
-    assert 0.5 < m.stream_confidence(sx) < 1.0
+    assert m.location(x) == pytest.approx(0.5)
+    assert 0.5 < m.stream_location(dict.fromkeys(STREAM_FEATURES, 1.0)) < 1.0
+    # the border factor: unsure on a border, sure a metre or two from it, 1 where the place is no pose's
+    assert m.border_probability(0.0) < 0.5 < m.border_probability(1.0) < m.border_probability(2.0)
+    assert m.border_probability(None) == 1.0 and ConfidenceModel(frame=m.frame).border_probability(0.0) == 1.0
+    assert ConfidenceModel(frame=m.frame).stream_location(dict.fromkeys(STREAM_FEATURES, 1.0)) is None
     with pytest.raises(ValueError, match="frame weights"):
         ConfidenceModel(frame=(1.0,))
+    with pytest.raises(ValueError, match="border weights must be finite"):
+        ConfidenceModel(frame=m.frame, border=(1.0, float("nan")))
     with pytest.raises(ValueError, match="vpr-calibrate"):
         ConfidenceModel.from_json({**m.to_json(), "frame_features": ["bias", "other"]})
     assert logit(1.0) == 12.0 and logit(0.0) == -12.0

@@ -175,7 +175,7 @@ def test_streams_agree_along_a_traversal_and_bad_names_are_refused_first(tiny_mo
     rec = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), streams=Streams(StreamConfig(max_streams=1)))
     # a confidence model that is sure of every verified match, so the stream's prior and agreement act
     rec.confidence_model = ConfidenceModel(
-        frame=tuple(5.0 if f == "verified" else 0.0 for f in FRAME_FEATURES), stream=(-1.0, 1.0, 1.0, 0.0)
+        frame=tuple(5.0 if f == "verified" else 0.0 for f in FRAME_FEATURES), stream=(-1.0, 1.0, 1.0, 0.0, -1.0)
     )
     day = [f for f in frames if f.meta.condition == "day" and f.meta.camera == "forward"]
     _db_of(rec, day)
