@@ -39,7 +39,7 @@ from vpr.runtime.placedb import PlaceDB
 from vpr.runtime.readers import Dataset, open_dataset, open_frames
 from vpr.runtime.readers.cli import _values
 from vpr.runtime.recognizer import LABEL_SOURCES, Recognizer
-from vpr.runtime.verify import DOFS, VerifyConfig
+from vpr.runtime.verify import VERIFY_PRESETS, VerifyConfig
 
 PROG = "vpr-calibrate"
 L2 = 1e-2  # a light ridge: keeps the weights finite where a feature separates the training set
@@ -184,7 +184,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--segmenter", type=Path, help="ONNX segmenter (default: the shipped one)")
     p.add_argument("--class-map", type=Path, help="class-map JSON for a segmenter of your own (docs/segmenter.md)")
-    p.add_argument("--dof", type=int, choices=DOFS, default=4, help="4: level cameras (gravity known), 6: any tilt")
+    p.add_argument(
+        "--verify",
+        choices=VERIFY_PRESETS,
+        default="level",
+        help="level: 4-DoF fits for level cameras (gravity known); free: 6-DoF for cameras of any tilt",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
 
@@ -204,7 +209,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             labels=args.labels,
             segmenter=args.segmenter,
             class_map=args.class_map,
-            verify=VerifyConfig(dof=args.dof),
+            verify=VERIFY_PRESETS[args.verify],
             progress=not args.quiet,
         )
     except (ValueError, FileNotFoundError) as exc:

@@ -18,12 +18,16 @@ and hypotheses):
 3. **Scoring**: a correspondence is an inlier when the moved query centre lies within ``inlier_m +
    inlier_rel * Z`` of the candidate centre (the bound grows with depth, as a blob centre's error does:
    depth noise grows with Z^2 and the visible part of a large object changes with the viewpoint). The
-   hypothesis with the largest inlier weight wins.
-4. **Refinement**: weighted least squares on the inliers (closed form for both models), then the inliers
-   are counted again, ``refine_iterations`` times.
-5. **Decision**: at least ``min_inliers`` distinct query blobs agree, and their spread (the second
-   singular value of the centred inlier centres; for 4-DoF, of their horizontal positions) is at least
-   ``min_spread_m``, else ``verified`` is false with a reason (``REASONS``).
+   hypothesis with the largest inlier weight wins, each inlier counting ``1 - r^2 / bound^2`` (MSAC,
+   ``score="msac"``; ``"count"``: 1), so that of two motions with as many inliers the closer one wins.
+4. **Refinement**: weighted least squares (closed form for both models) on the inliers thinned to
+   one-to-one pairs (each query blob keeps its closest candidate blob, then each candidate blob its
+   closest query blob), then the inliers are found again, ``refine_iterations`` times.
+5. **Decision**: at least ``min_inliers`` one-to-one pairs agree, and their query blobs' spread (the
+   second largest standard deviation along a principal axis; for 4-DoF, of their horizontal positions)
+   is at least ``min_spread_m``, else ``verified`` is false with a reason (``REASONS``).
+
+Its cost per query is measured by ``bench/verification.py`` (``bench/verification.md``).
 
 **4-DoF or 6-DoF** (``VerifyConfig.dof``). A ground robot's or a car's camera is level, or its tilt is
 known from an IMU: the camera's y axis is then the direction of gravity, and the motion between two views
@@ -67,7 +71,9 @@ _DEFAULT_EXCLUDE = tuple(CLASS_IDS[n] for n in ("road", "sidewalk", "lane_markin
 
 @dataclass(frozen=True)
 class VerifyConfig:
-    """How candidates are verified (module docstring). Distances in metres."""
+    """How candidates are verified (module docstring). Distances in metres. The defaults were chosen on the
+    ``small`` worlds of seeds 31 and 32 (``docs/verification.md``); ``VERIFY_PRESETS`` names the two
+    motion models."""
 
     dof: int = 4
     hypotheses: int = 40  # scored minimal sets per candidate
