@@ -16,9 +16,10 @@ from a Platt fit of top-1 correctness against similarity that ``vpr-export --gra
 model (``metrics.fit_match_calibration``). A model exported without it gives ``(1 + similarity) / 2``
 and ``Recognition.calibrated`` is False.
 
-**Verification** (on by default; ``verify=None`` turns it off): the ``verify_k`` nearest entries are checked
-against the query's 3-D blob structure (``vpr.runtime.verify``) and re-ranked by ``support +
-similarity_weight * similarity``. The result says whether the best one is ``verified`` (or why not), its
+**Verification** (on by default; ``verify=None`` turns it off): the ``verify_k`` (10) nearest entries are
+checked against the query's 3-D blob structure (``vpr.runtime.verify``) and re-ranked by ``support +
+similarity_weight * similarity``; where the answer is unsure, the next ones down to the ``expand_k``-th
+(20) are checked too. The result says whether the best one is ``verified`` (or why not), its
 inliers, the query camera's pose in the matched entry's camera frame (``relative_pose``) and, where the
 entry has a world pose, in the world (``pose``). With a pose and a map with poses, the recognised
 ``place`` is that of the map entry nearest to the query's estimated position (``place_from="pose"``):
@@ -46,7 +47,7 @@ from vpr.runtime.graph import SceneGraph, build_graph
 from vpr.runtime.metrics import match_probability
 from vpr.runtime.placedb import Match, PlaceDB
 from vpr.runtime.segmenter import Segmenter
-from vpr.runtime.verify import Structure, Verification, VerifyConfig, verify
+from vpr.runtime.verify import Structure, Verification, VerifyConfig, unchecked, verify
 
 # "segment" is 0 for a frame that brings its labels, "verify" 0 with verification off
 STAGES = ("segment", "graph", "embed", "query", "verify")
@@ -145,7 +146,11 @@ class Recognizer:
     labels: where labels come from, one of ``LABEL_SOURCES``.
     verify: how candidates are verified; ``"model"`` (default) takes the configuration stored with the
         model's calibration (``VerifyConfig()`` if it has none), None turns verification off.
-    verify_k: how many nearest entries are verified and re-ranked (at least ``k`` are).
+    verify_k: how many nearest entries are verified and re-ranked first.
+    expand_k, expand_below: where the answer from the first ``verify_k`` is unsure (its location
+        confidence below ``expand_below``; without a calibrated model: not verified), the entries down to
+        the ``expand_k``-th are verified too and all are ranked again (``expand_k = verify_k``: never).
+        Matches beyond those (``k > expand_k``) come back unverified (reason ``"unchecked"``).
     streams: the per-stream memory (``Streams()`` by default).
     """
 
@@ -159,6 +164,8 @@ class Recognizer:
         labels: str = "auto",
         verify: VerifyConfig | str | None = "model",
         verify_k: int = 10,
+        expand_k: int = 20,
+        expand_below: float = 0.9,
         streams: Streams | None = None,
     ) -> None:
         if labels not in LABEL_SOURCES:
@@ -179,15 +186,17 @@ class Recognizer:
         self._lock = lock if lock is not None else contextlib.nullcontext()
         cal = embedder.info.calibration
         self._calibration = (float(cal["a"]), float(cal["b"])) if cal else None
-        if verify_k < 1:
-            raise ValueError(f"verify_k must be >= 1, got {verify_k}")
+        if not 1 <= verify_k <= expand_k:
+            raise ValueError(f"need 1 <= verify_k <= expand_k, got {verify_k} and {expand_k}")
+        if not 0.0 <= expand_below <= 1.0:
+            raise ValueError(f"expand_below is a probability, got {expand_below}")
         stored = embedder.info.raw.get("verification") or {}
         if isinstance(verify, str):
             if verify != "model":
                 raise ValueError(f'verify must be a VerifyConfig, "model" or None, got {verify!r}')
             verify = VerifyConfig.from_json(stored["config"]) if stored.get("config") else VerifyConfig()
         self.verify_config: VerifyConfig | None = verify
-        self.verify_k = verify_k
+        self.verify_k, self.expand_k, self.expand_below = verify_k, expand_k, expand_below
         self.confidence_model = ConfidenceModel.from_json(stored["confidence"]) if stored.get("confidence") else None
         self.streams = streams if streams is not None else Streams()  # (an empty Streams is falsy)
 
@@ -232,28 +241,28 @@ class Recognizer:
         t1 = time.perf_counter()
         cfg = self.verify_config
         with self._lock:
-            rows, sims = self.db.query_batch(e[None], max(k, self.verify_k) if cfg is not None else k)
+            rows, sims = self.db.query_batch(e[None], max(k, self.expand_k) if cfg is not None else k)
             rows, sims = rows[0], sims[0].astype(np.float64)
             structures = self.db.structures(rows) if cfg is not None else None
             matches = [self.db.match(int(r), float(v)) for r, v in zip(rows, sims, strict=True)]
         t2 = time.perf_counter()
-        out: dict = {}
         verifications = None
         if cfg is not None:
             qs = Structure.of_graph(g)
-            verifications = verify(qs, structures, cfg)
-            key = np.array([v.support for v in verifications]) + cfg.similarity_weight * sims
-            if stream is not None:
-                est = [
-                    None if m.pose is None or v.relative_pose is None else (m.pose @ v.relative_pose)[:3, 3]
-                    for m, v in zip(matches, verifications, strict=True)
-                ]
-                key = key + self.streams.prior(stream, est, [m.place for m in matches])
-            order = np.argsort(-key, kind="stable")[:k]
-            matches = [matches[i] for i in order]
-            verifications = [verifications[i] for i in order]
-            out = self._localise(matches, verifications, key[order], stream)
-            out |= {"query_structure": qs, "match_structure": structures[order[0]]}
+            n = min(self.verify_k, len(matches))
+            verifications = verify(qs, structures[:n], cfg)
+            order, out = self._assess(matches[:n], verifications, sims[:n], stream)
+            wider = min(self.expand_k, len(matches))
+            if n < wider and self._unsure(out):  # look further down the list
+                verifications += verify(qs, structures[n:wider], cfg)
+                n = wider
+                order, out = self._assess(matches[:n], verifications, sims[:n], stream)
+            out = self._decide(out, stream) | {"query_structure": qs, "match_structure": structures[order[0]]}
+            # the verified candidates as ranked, then any further ones (k > expand_k) unchecked, by similarity
+            order = [*order.tolist(), *range(n, len(matches))]
+            verifications += [unchecked()] * (len(matches) - n)
+            matches = [matches[i] for i in order][:k]
+            verifications = [verifications[i] for i in order][:k]
         else:
             matches = matches[:k]
             out = {"reason": "off", "place": matches[0].place if matches else -1}
@@ -273,15 +282,28 @@ class Recognizer:
             **out,
         )
 
-    def _localise(
-        self,
-        matches: list[Match],
-        verifications: list[Verification],
-        keys: np.ndarray,
-        stream: str | None,
-    ) -> dict:
-        """The best (re-ranked) match's pose, place and confidence (module docstring)."""
-        best, v = matches[0], verifications[0]
+    def _unsure(self, out: dict) -> bool:
+        """Whether an answer from the first ``verify_k`` candidates should look down to ``expand_k``: its
+        location factor is below ``expand_below`` (without a calibrated model: it is not verified)."""
+        loc = out["_location"]
+        return (not out["verified"]) if loc is None else loc < self.expand_below
+
+    def _assess(
+        self, matches: list[Match], verifications: list[Verification], sims: np.ndarray, stream: str | None
+    ) -> tuple[np.ndarray, dict]:
+        """The ranking of the candidates (``order`` into them) and the best one's pose, place and confidence
+        factors (module docstring), with no side effect on the stream."""
+        cfg = self.verify_config
+        key = np.array([v.support for v in verifications]) + cfg.similarity_weight * sims
+        if stream is not None:
+            est = [
+                None if m.pose is None or v.relative_pose is None else (m.pose @ v.relative_pose)[:3, 3]
+                for m, v in zip(matches, verifications, strict=True)
+            ]
+            key = key + self.streams.prior(stream, est, [m.place for m in matches])
+        order = np.argsort(-key, kind="stable")
+        ranked = [(matches[i], verifications[i], float(key[i])) for i in order]
+        best, v, _ = ranked[0]
         rel = v.relative_pose if v.verified else None
         pose = best.pose @ rel if rel is not None and best.pose is not None else None
         place, place_from, margin = best.place, "match", None
@@ -290,26 +312,17 @@ class Recognizer:
                 at = self.db.place_at(pose[:3, 3])
             if at is not None:
                 place, place_from, margin = at[1], "pose", min(at[2], MARGIN_CLIP_M)
-        rival = 0.0
         cm = self.confidence_model
         rival_m = cm.rival_m if cm is not None else 5.0
-        for m, w, key in zip(matches[1:], verifications[1:], keys[1:], strict=True):
+        rival = 0.0
+        for m, w, kk in ranked[1:]:
             if pose is not None and m.pose is not None and w.relative_pose is not None:
                 elsewhere = np.linalg.norm((m.pose @ w.relative_pose)[:3, 3] - pose[:3, 3]) > rival_m
             else:
                 elsewhere = m.place != place
-            if elsewhere:
-                rival = max(rival, float(key))
-                break  # keys are sorted: the first one elsewhere is the best rival
-        out = {
-            "verified": v.verified,
-            "reason": v.reason,
-            "inliers": v.inliers,
-            "relative_pose": rel,
-            "pose": pose,
-            "place": place,
-            "place_from": place_from,
-        }
+            if elsewhere:  # keys are sorted: the first one elsewhere is the best rival
+                rival = kk
+                break
         x = {
             "bias": 1.0,
             "similarity": best.similarity,
@@ -318,13 +331,30 @@ class Recognizer:
             "verified": float(v.verified),
             "rival": rival,
         }
-        out["confidence_features"] = x | {"place_margin_m": margin}
-        location = cm.location(x) if cm is not None else None
-        border = cm.border_probability(margin) if cm is not None else 1.0
+        out = {
+            "verified": v.verified,
+            "reason": v.reason,
+            "inliers": v.inliers,
+            "relative_pose": rel,
+            "pose": pose,
+            "place": place,
+            "place_from": place_from,
+            "confidence_features": x | {"place_margin_m": margin},
+            "_location": cm.location(x) if cm is not None else None,
+            "_border": cm.border_probability(margin) if cm is not None else 1.0,
+        }
+        return order, out
+
+    def _decide(self, out: dict, stream: str | None) -> dict:
+        """The confidence of an assessed answer, and the stream's memory of it."""
+        out = dict(out)
+        location, border = out.pop("_location"), out.pop("_border")
         out["frame_confidence"] = out["confidence"] = None if location is None else location * border
         if stream is not None:
+            cm = self.confidence_model
+            pose = out["pose"]
             frame_logit = logit(location) if location is not None else 0.0
-            sx = self.streams.observe(stream, None if pose is None else pose[:3, 3], place, frame_logit)
+            sx = self.streams.observe(stream, None if pose is None else pose[:3, 3], out["place"], frame_logit)
             out["stream_features"] = sx = {"bias": 1.0, **sx}
             stream_location = cm.stream_location(sx) if cm is not None else None
             if stream_location is not None:

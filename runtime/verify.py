@@ -60,6 +60,7 @@ REASONS = {
     "no_correspondences": "no blob of the query has a counterpart of the same class in the candidate",
     "too_few_inliers": "too few blobs agree with one rigid motion",
     "degenerate": "the agreeing blobs lie too close together (or on a line) to fix a pose",
+    "unchecked": "further down the list than the candidates verified for this query",
 }
 DOFS = (4, 6)
 SCORES = ("msac", "count")
@@ -211,6 +212,11 @@ class Verification:
 def unverifiable() -> Verification:
     """The verification of a candidate without structure."""
     return _failed("unverifiable", 0)
+
+
+def unchecked() -> Verification:
+    """The verification of a candidate that was not verified (beyond those the query looked at)."""
+    return _failed("unchecked", 0)
 
 
 def _failed(reason: str, correspondences: int) -> Verification:

@@ -187,3 +187,22 @@ def test_streams_agree_along_a_traversal_and_bad_names_are_refused_first(tiny_mo
         rec.recognize(day[0], stream="x" * 100)
     with pytest.raises(StreamLimitError):
         rec.recognize(day[0], stream="robot-2")
+
+
+def test_unsure_answers_look_further_and_long_lists_come_back_unchecked(tiny_model, frames):
+    emb = Embedder(tiny_model)
+    db = PlaceDB(emb.dim, emb.model_id)
+    Recognizer(emb, db).enrol(frames[0], 0)
+    rec = Recognizer(emb, db, k=3, verify_k=1, expand_k=2)
+    _db_of(rec, [f for f in frames if f.meta.condition == "day"][1:6])
+    night = next(f for f in frames if f.meta.condition == "night")
+    r = rec.recognize(night, k=5)
+    assert len(r.matches) == len(r.verifications) == 5
+    reasons = [v.reason for v in r.verifications]
+    assert reasons[2:] == ["unchecked"] * 3  # only the first two were looked at (verify_k 1, then 2)
+    if not Recognizer(emb, db, verify_k=1, expand_k=1).recognize(night).verified:  # unsure at 1: looked at 2
+        assert "unchecked" not in reasons[:2]
+    with pytest.raises(ValueError, match="verify_k <= expand_k"):
+        Recognizer(emb, db, verify_k=5, expand_k=2)
+    with pytest.raises(ValueError, match="probability"):
+        Recognizer(emb, db, expand_below=2.0)
