@@ -233,12 +233,23 @@ class PlaceDB:
             "metadata": [copy.deepcopy(self._meta[i]) for i in r],
         }
 
-    def match(self, row: int, similarity: float) -> Match:
-        """The ``Match`` of ``row`` with the given similarity (as ``query`` builds them)."""
+    def match(self, row: int, similarity: float, copy_metadata: bool = True) -> Match:
+        """The ``Match`` of ``row`` with the given similarity (as ``query`` builds them). With
+        ``copy_metadata=False`` its metadata is the stored dict itself, not a copy: for a caller that only
+        ranks candidates and copies the ones it hands out (stored dicts are replaced, never changed, so
+        the reference stays a valid snapshot)."""
         (r,) = self._check_rows([row])
-        return self._match(int(r), float(similarity))
+        return self._match(int(r), float(similarity), copy_metadata)
 
-    def _match(self, r: int, sim: float) -> Match:
+    def matches(self, rows: Any, similarities: Any, copy_metadata: bool = True) -> list[Match]:
+        """``match`` for each of ``rows`` with its similarity (the rows checked once)."""
+        r = self._check_rows(rows)
+        sims = np.asarray(similarities, np.float64).reshape(-1)
+        if len(sims) != len(r):
+            raise ValueError(f"{len(r)} rows but {len(sims)} similarities")
+        return [self._match(i, s, copy_metadata) for i, s in zip(r.tolist(), sims.tolist(), strict=True)]
+
+    def _match(self, r: int, sim: float, copy_metadata: bool = True) -> Match:
         pose = self._poses[r]
         return Match(
             entry_id=int(self._ids[r]),
@@ -246,7 +257,7 @@ class PlaceDB:
             similarity=sim,
             distance=1.0 - sim,
             pose=None if np.isnan(pose[0, 0]) else pose.copy(),
-            metadata=copy.deepcopy(self._meta[r]),
+            metadata=copy.deepcopy(self._meta[r]) if copy_metadata else self._meta[r],
         )
 
     def place_at(self, position: Any) -> tuple[int, int, float] | None:

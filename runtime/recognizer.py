@@ -34,9 +34,10 @@ Imports numpy, OpenCV and onnxruntime only (through the graph builder, the segme
 from __future__ import annotations
 
 import contextlib
+import copy
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -244,7 +245,8 @@ class Recognizer:
             rows, sims = self.db.query_batch(e[None], max(k, self.expand_k) if cfg is not None else k)
             rows, sims = rows[0], sims[0].astype(np.float64)
             structures = self.db.structures(rows) if cfg is not None else None
-            matches = [self.db.match(int(r), float(v)) for r, v in zip(rows, sims, strict=True)]
+            # the candidates' metadata is copied only for the k matches handed out (below)
+            matches = self.db.matches(rows, sims, copy_metadata=False)
         t2 = time.perf_counter()
         verifications = None
         if cfg is not None:
@@ -266,6 +268,7 @@ class Recognizer:
         else:
             matches = matches[:k]
             out = {"reason": "off", "place": matches[0].place if matches else -1}
+        matches = [replace(m, metadata=copy.deepcopy(m.metadata)) for m in matches]
         t3 = time.perf_counter()
         timings = timings | {"query": 1e3 * (t2 - t1), "verify": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)}
         scores = self.scores(np.array([m.similarity for m in matches]))

@@ -586,3 +586,15 @@ def test_place_at_finds_the_nearest_entry_and_the_border():
     assert PlaceDB(D, "x").place_at([0, 0, 0]) is None
     with pytest.raises(ValueError, match="position"):
         db.place_at([0, 0])
+
+
+def test_matches_of_rows_equal_match_and_can_share_metadata():
+    db, _ = make_db(10)
+    ms = db.matches([3, 0, 7], [0.5, 0.25, -0.1])
+    assert ms == [db.match(3, 0.5), db.match(0, 0.25), db.match(7, -0.1)]
+    shared = db.matches([3], [0.5], copy_metadata=False)[0]
+    assert shared.metadata is db._meta[3] and ms[0].metadata is not db._meta[3]
+    with pytest.raises(ValueError, match="2 rows but 1 similarities"):
+        db.matches([1, 2], [0.1])
+    with pytest.raises(IndexError):
+        db.matches([10], [0.1])
