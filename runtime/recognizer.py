@@ -245,8 +245,8 @@ class Recognizer:
             rows, sims = self.db.query_batch(e[None], max(k, self.expand_k) if cfg is not None else k)
             rows, sims = rows[0], sims[0].astype(np.float64)
             structures = self.db.structures(rows) if cfg is not None else None
-            # the candidates' metadata is copied only for the k matches handed out (below)
-            matches = self.db.matches(rows, sims, copy_metadata=False)
+            # with verification, the candidates' metadata is copied only for the k matches handed out (below)
+            matches = self.db.matches(rows, sims, copy_metadata=cfg is None)
         t2 = time.perf_counter()
         verifications = None
         if cfg is not None:
@@ -263,12 +263,11 @@ class Recognizer:
             # the verified candidates as ranked, then any further ones (k > expand_k) unchecked, by similarity
             order = [*order.tolist(), *range(n, len(matches))]
             verifications += [unchecked()] * (len(matches) - n)
-            matches = [matches[i] for i in order][:k]
+            matches = [replace(matches[i], metadata=copy.deepcopy(matches[i].metadata)) for i in order[:k]]
             verifications = [verifications[i] for i in order][:k]
         else:
             matches = matches[:k]
             out = {"reason": "off", "place": matches[0].place if matches else -1}
-        matches = [replace(m, metadata=copy.deepcopy(m.metadata)) for m in matches]
         t3 = time.perf_counter()
         timings = timings | {"query": 1e3 * (t2 - t1), "verify": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)}
         scores = self.scores(np.array([m.similarity for m in matches]))
