@@ -59,6 +59,14 @@ FORMAT_NAME = "graphvpr-places"
 FORMAT_VERSION = 2
 SUPPORTED_VERSIONS = (1, 2)
 STRUCT_KEYS = ("struct_counts", "struct_image_size", "struct_labels", "struct_xyz", "struct_areas", "struct_boxes")
+#: The dtype each ``Structure`` array is stored in (``places.npz`` and the service's journal).
+STRUCT_DTYPES = {
+    "labels": np.dtype(np.uint8),
+    "xyz": np.dtype(np.float32),
+    "areas": np.dtype(np.int32),
+    "boxes": np.dtype(np.int16),
+}
+_STRUCT_ROW = {"labels": (), "xyz": (3,), "areas": (), "boxes": (4,)}  # the shape of one blob's row
 DTYPES = ("float32", "float16")
 
 # query_batch scores queries in blocks so the [block, N] score matrix stays below this many floats (64 MB).
@@ -296,7 +304,8 @@ class PlaceDB:
                 each a 4x4 pose or None.
             metadata: None or N JSON-serialisable dicts. They are stored as their JSON round trip (a copy:
                 tuples become lists, non-string keys strings), so they come back from a file unchanged.
-            structures: None or N items, each a ``Structure`` (what verification checks) or None.
+            structures: None or N items, each a ``Structure`` (what verification checks) or None; stored in
+                ``STRUCT_DTYPES`` (``canonical_structure``).
 
         Raises:
             ValueError: if any input is invalid; the database is then unchanged.
@@ -326,8 +335,13 @@ class PlaceDB:
             structs: list[Structure | None] = [None] * n
         else:
             structs = list(structures)
-            if len(structs) != n or not all(x is None or isinstance(x, Structure) for x in structs):
-                raise ValueError(f"structures must be {n} items, each a Structure or None")
+            if len(structs) != n:
+                raise ValueError(f"structures must be {n} items, each a Structure or None, got {len(structs)}")
+            for i, x in enumerate(structs):
+                try:
+                    structs[i] = None if x is None else canonical_structure(x)
+                except ValueError as exc:
+                    raise ValueError(f"structures[{i}]: {exc}") from None
 
         # All validated: now change the database.
         self._reserve(self._n + n)
@@ -677,6 +691,41 @@ class PlaceDB:
         self._next_id = next_id
 
 
+def canonical_structure(structure: Any) -> Structure:
+    """``structure`` with its arrays in ``STRUCT_DTYPES`` (copies), or ValueError for what they cannot hold
+    exactly: a class id, area, box coordinate or image size out of its type's range, an infinite blob centre
+    (NaN, no depth, is fine). ``PlaceDB.add`` stores structures so, and the service journals them so."""
+    if not isinstance(structure, Structure):
+        raise ValueError(f"structure must be a vpr.runtime.verify.Structure or None, got {type(structure).__name__}")
+    try:
+        size = np.asarray(structure.image_size)
+    except (TypeError, ValueError):
+        size = np.zeros(0)
+    if size.shape != (2,) or size.dtype.kind not in "iu":
+        raise ValueError(f"structure.image_size must be (width, height) integers, got {structure.image_size!r}")
+    if (size < 0).any():
+        raise ValueError(f"structure.image_size must be non-negative, got {structure.image_size!r}")
+    out = {}
+    for name, dtype in STRUCT_DTYPES.items():
+        a = np.asarray(getattr(structure, name))
+        if dtype.kind == "f":
+            if a.dtype.kind not in "iuf":
+                raise ValueError(f"structure {name} must be numbers, got dtype {a.dtype}")
+            with np.errstate(over="ignore", invalid="ignore"):
+                cast = a.astype(dtype)
+            if np.isinf(cast).any():
+                raise ValueError(f"structure {name} holds an infinite value (NaN marks a blob without depth)")
+        else:
+            if a.dtype.kind not in "biu":
+                raise ValueError(f"structure {name} must be integers, got dtype {a.dtype}")
+            info = np.iinfo(dtype)
+            if a.size and (int(a.min()) < info.min or int(a.max()) > info.max):
+                raise ValueError(f"structure {name} has values outside {dtype} ({info.min}..{info.max})")
+            cast = a.astype(dtype)
+        out[name] = np.ascontiguousarray(cast)
+    return Structure(**out, image_size=(int(size[0]), int(size[1])))
+
+
 def _pack_structures(structs: list[Structure | None]) -> dict[str, np.ndarray]:
     """The ``struct_*`` arrays of the file format (module docstring)."""
     have = [s for s in structs if s is not None]
@@ -685,10 +734,10 @@ def _pack_structures(structs: list[Structure | None]) -> dict[str, np.ndarray]:
         "struct_image_size": np.array([(0, 0) if s is None else s.image_size for s in structs], np.int32).reshape(
             -1, 2
         ),
-        "struct_labels": np.concatenate([s.labels for s in have] or [np.zeros(0, np.uint8)]).astype(np.uint8),
-        "struct_xyz": np.concatenate([s.xyz for s in have] or [np.zeros((0, 3), np.float32)]).astype(np.float32),
-        "struct_areas": np.concatenate([s.areas for s in have] or [np.zeros(0, np.int32)]).astype(np.int32),
-        "struct_boxes": np.concatenate([s.boxes for s in have] or [np.zeros((0, 4), np.int16)]).astype(np.int16),
+        **{
+            f"struct_{key}": np.concatenate([getattr(s, key) for s in have] or [np.zeros((0, *_STRUCT_ROW[key]), dt)])
+            for key, dt in STRUCT_DTYPES.items()
+        },
     }
 
 
@@ -704,13 +753,8 @@ def _unpack_structures(a: dict[str, np.ndarray], n: int, path: Path) -> list[Str
     if size.dtype != np.int32 or size.shape != (n, 2):
         raise ValueError(f"{path} is inconsistent: struct_image_size must be [{n}, 2] int32")
     t = int(np.maximum(counts, 0).sum())
-    expect = {
-        "struct_labels": (lab, np.uint8, (t,)),
-        "struct_xyz": (xyz, np.float32, (t, 3)),
-        "struct_areas": (areas, np.int32, (t,)),
-        "struct_boxes": (boxes, np.int16, (t, 4)),
-    }
-    for key, (arr, dt, shape) in expect.items():
+    for name, dt in STRUCT_DTYPES.items():
+        key, arr, shape = f"struct_{name}", a[f"struct_{name}"], (t, *_STRUCT_ROW[name])
         if arr.dtype != dt or arr.shape != shape:
             raise ValueError(
                 f"{path} is inconsistent: {key} is {arr.dtype} {arr.shape}, expected {np.dtype(dt)} {list(shape)}"

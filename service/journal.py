@@ -80,7 +80,7 @@ from typing import Any
 
 import numpy as np
 
-from vpr.runtime.placedb import PlaceDB, as_int_array, fsync_dir
+from vpr.runtime.placedb import STRUCT_DTYPES, PlaceDB, as_int_array, fsync_dir
 from vpr.runtime.verify import Structure
 
 try:
@@ -94,12 +94,8 @@ _U32_MAX = 0xFFFFFFFF
 _ARRAY_KINDS = "biuf"
 DEFAULT_MAX_REQUEST_KEYS = 100_000
 #: The journal arrays of an enroll's scene structure (module docstring), and the dtype each is stored as.
-STRUCT_ARRAYS = {
-    "struct_labels": np.dtype(np.uint8),
-    "struct_xyz": np.dtype(np.float32),
-    "struct_areas": np.dtype(np.int32),
-    "struct_boxes": np.dtype(np.int16),
-    "struct_image_size": np.dtype(np.int32),
+STRUCT_ARRAYS = {f"struct_{name}": dtype for name, dtype in STRUCT_DTYPES.items()} | {
+    "struct_image_size": np.dtype(np.int32)
 }
 
 __all__ = ["DEFAULT_MAX_REQUEST_KEYS", "HEADER", "MAGIC", "STRUCT_ARRAYS", "DurableDB", "Journal", "JournalReplay"]
@@ -642,15 +638,14 @@ class DurableDB:
     ) -> tuple[np.ndarray, int, np.ndarray | None, dict, Structure | None]:
         """Run PlaceDB.add's checks on a scratch database; returns what to journal and add: the embedding as
         float64 [D], the place id, the pose (float64 4x4) or None, the metadata's JSON round trip and the
-        structure in its stored dtypes (``_canonical_structure``) or None."""
-        struct = None if structure is None else _canonical_structure(structure)
+        structure in its stored dtypes (``placedb.canonical_structure``) or None."""
         scratch = PlaceDB(self._db.dim, self._db.model_id, self._db.dtype)
-        scratch.add(embedding, place, poses=pose, metadata=metadata)
+        scratch.add(embedding, place, poses=pose, metadata=metadata, structures=[structure])
         if len(scratch) != 1:
             raise ValueError(f"enroll takes one [{self._db.dim}] embedding, got {len(scratch)}")
         emb = np.asarray(embedding).astype(np.float64).reshape(self._db.dim)
         pose_arr = scratch.poses[0].copy() if scratch.has_pose[0] else None
-        return emb, int(scratch.places[0]), pose_arr, scratch.metadata[0], struct
+        return emb, int(scratch.places[0]), pose_arr, scratch.metadata[0], scratch.structures([0])[0]
 
     def _seen(self, key: str | None, op: str) -> int | None:
         if key is None or key not in self._requests:
@@ -758,48 +753,6 @@ class DurableDB:
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-
-
-def _canonical_structure(structure: Any) -> Structure:
-    """``structure`` with its arrays in the dtypes the journal and ``places.npz`` store (copies), or ValueError
-    for what they cannot hold exactly: a class id, area, box coordinate or image size out of its type's range,
-    an infinite blob centre (NaN, no depth, is fine)."""
-    if not isinstance(structure, Structure):
-        raise ValueError(f"structure must be a vpr.runtime.verify.Structure or None, got {type(structure).__name__}")
-    try:
-        size = np.asarray(structure.image_size)
-    except (TypeError, ValueError):
-        size = np.zeros(0)
-    if size.shape != (2,) or size.dtype.kind not in "iu":
-        raise ValueError(f"structure.image_size must be (width, height) integers, got {structure.image_size!r}")
-    arrays = {
-        "struct_labels": structure.labels,
-        "struct_xyz": structure.xyz,
-        "struct_areas": structure.areas,
-        "struct_boxes": structure.boxes,
-        "struct_image_size": size,
-    }
-    out = {}
-    for name, dtype in STRUCT_ARRAYS.items():
-        a = np.asarray(arrays[name])
-        if dtype.kind == "f":
-            if a.dtype.kind not in "iuf":
-                raise ValueError(f"structure {name[7:]} must be numbers, got dtype {a.dtype}")
-            with np.errstate(over="ignore", invalid="ignore"):
-                cast = a.astype(dtype)
-            if np.isinf(cast).any():
-                raise ValueError(f"structure {name[7:]} holds an infinite value (NaN marks a blob without depth)")
-        else:
-            if a.dtype.kind not in "biu":
-                raise ValueError(f"structure {name[7:]} must be integers, got dtype {a.dtype}")
-            info = np.iinfo(dtype)
-            if a.size and (int(a.min()) < info.min or int(a.max()) > info.max):
-                raise ValueError(f"structure {name[7:]} has values outside {dtype} ({info.min}..{info.max})")
-            cast = a.astype(dtype)
-        out[name] = np.ascontiguousarray(cast)
-    if (out["struct_image_size"] < 0).any():
-        raise ValueError(f"structure.image_size must be non-negative, got {structure.image_size!r}")
-    return _structure_of_arrays(out)
 
 
 def _structure_arrays(structure: Structure) -> dict[str, np.ndarray]:

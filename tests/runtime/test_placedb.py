@@ -571,7 +571,14 @@ def test_structures_must_be_structures():
         db.add(np.ones((2, D)), [0, 1], structures=[None])
     with pytest.raises(ValueError, match="structures"):
         db.add(np.ones((1, D)), [0], structures=["graph"])
+    # what the file cannot hold exactly is refused on the way in, not wrapped when saved
+    s = _structure(np.random.default_rng(0), 3)
+    wide = type(s)(s.labels.astype(np.int64) + 300, s.xyz, s.areas, s.boxes, s.image_size)
+    with pytest.raises(ValueError, match=r"structures\[0\]: structure labels has values outside uint8"):
+        db.add(np.ones((1, D)), [0], structures=[wide])
     assert len(db) == 0
+    db.add(np.ones((1, D)), [0], structures=[type(s)(s.labels.astype(np.int64), s.xyz, s.areas, s.boxes, (320, 240))])
+    assert db.structures([0])[0].labels.dtype == np.uint8
 
 
 def test_place_at_finds_the_nearest_entry_and_the_border():
