@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vpr.export.exporter import write_metadata
-from vpr.runtime.confidence import FRAME_FEATURES, STREAM_FEATURES, ConfidenceModel
+from vpr.runtime.confidence import FRAME_FEATURES, RIVAL_M, STREAM_FEATURES, ConfidenceModel
 from vpr.runtime.db_cli import open_segmenter
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.metrics import fit_logistic
@@ -93,7 +93,7 @@ def calibrate(
     if not len(db):
         raise ValueError("none of the map frames has a place label")
 
-    rival_m = ConfidenceModel(frame=(0.0,) * len(FRAME_FEATURES)).rival_m
+    rival_m = RIVAL_M
 
     def run(streams: bool) -> list[dict]:
         rows = []

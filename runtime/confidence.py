@@ -50,6 +50,7 @@ FRAME_FEATURES = ("bias", "similarity", "support", "log_inliers", "verified", "r
 STREAM_FEATURES = ("bias", "frame_logit", "agreeing", "agreeing_logit", "disagreeing_logit")
 BORDER_FEATURES = ("bias", "place_margin_m")
 MARGIN_CLIP_M = 2.0  # well beyond the pose error of a verified match (median ~0.3 m)
+RIVAL_M = 5.0  # a candidate whose estimate is further than this from the best one's is "elsewhere"
 _LOGIT_CLIP = 12.0
 
 
@@ -71,7 +72,7 @@ class ConfidenceModel:
     frame: tuple[float, ...]
     stream: tuple[float, ...] | None = None
     border: tuple[float, ...] | None = None
-    rival_m: float = 5.0
+    rival_m: float = RIVAL_M
 
     def __post_init__(self) -> None:
         for name, names in (("frame", FRAME_FEATURES), ("stream", STREAM_FEATURES), ("border", BORDER_FEATURES)):

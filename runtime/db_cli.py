@@ -202,7 +202,7 @@ def evaluate_recognizer(
         elif r.confidence is not None:
             top1.append(r.confidence)
         else:
-            top1.append(r.verifications[0].support + rec.verify_config.similarity_weight * r.matches[0].similarity)
+            top1.append(rec.verify_config.rank_key(r.verifications[0].support, r.matches[0].similarity))
         query_places.append(frame.meta.place)
         verified += r.verified
         err = _pose_error(r.pose, frame.pose) if r.pose is not None and frame.pose is not None else None

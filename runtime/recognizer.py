@@ -18,8 +18,8 @@ and ``Recognition.calibrated`` is False.
 
 **Verification** (on by default; ``verify=None`` turns it off): the ``verify_k`` (10) nearest entries are
 checked against the query's 3-D blob structure (``vpr.runtime.verify``) and re-ranked by ``support +
-similarity_weight * similarity``; where the answer is unsure, the next ones down to the ``expand_k``-th
-(20) are checked too. The result says whether the best one is ``verified`` (or why not), its
+similarity_weight * similarity`` (``VerifyConfig.rank_key``); where the answer is unsure, the next ones
+down to the ``expand_k``-th (20) are checked too. The result says whether the best one is ``verified`` (or why not), its
 inliers, the query camera's pose in the matched entry's camera frame (``relative_pose``) and, where the
 entry has a world pose, in the world (``pose``). With a pose and a map with poses, the recognised
 ``place`` is that of the map entry nearest to the query's estimated position (``place_from="pose"``):
@@ -41,7 +41,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from vpr.runtime.confidence import MARGIN_CLIP_M, ConfidenceModel, Streams, logit
+from vpr.runtime.confidence import MARGIN_CLIP_M, RIVAL_M, ConfidenceModel, Streams, logit
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.frame import Frame
 from vpr.runtime.graph import SceneGraph, build_graph
@@ -295,17 +295,16 @@ class Recognizer:
     ) -> tuple[np.ndarray, dict]:
         """The ranking of the candidates (``order`` into them) and the best one's pose, place and confidence
         factors (module docstring), with no side effect on the stream."""
-        cfg = self.verify_config
-        key = np.array([v.support for v in verifications]) + cfg.similarity_weight * sims
+        key = self.verify_config.rank_key(np.array([v.support for v in verifications]), sims)
+        # where each candidate says the query is (None without a fit or an entry pose)
+        est = [
+            None if m.pose is None or v.relative_pose is None else (m.pose @ v.relative_pose)[:3, 3]
+            for m, v in zip(matches, verifications, strict=True)
+        ]
         if stream is not None:
-            est = [
-                None if m.pose is None or v.relative_pose is None else (m.pose @ v.relative_pose)[:3, 3]
-                for m, v in zip(matches, verifications, strict=True)
-            ]
             key = key + self.streams.prior(stream, est, [m.place for m in matches])
         order = np.argsort(-key, kind="stable")
-        ranked = [(matches[i], verifications[i], float(key[i])) for i in order]
-        best, v, _ = ranked[0]
+        best, v = matches[order[0]], verifications[order[0]]
         rel = v.relative_pose if v.verified else None
         pose = best.pose @ rel if rel is not None and best.pose is not None else None
         place, place_from, margin = best.place, "match", None
@@ -315,15 +314,15 @@ class Recognizer:
             if at is not None:
                 place, place_from, margin = at[1], "pose", min(at[2], MARGIN_CLIP_M)
         cm = self.confidence_model
-        rival_m = cm.rival_m if cm is not None else 5.0
+        rival_m = cm.rival_m if cm is not None else RIVAL_M
         rival = 0.0
-        for m, w, kk in ranked[1:]:
-            if pose is not None and m.pose is not None and w.relative_pose is not None:
-                elsewhere = np.linalg.norm((m.pose @ w.relative_pose)[:3, 3] - pose[:3, 3]) > rival_m
+        for i in order[1:]:
+            if pose is not None and est[i] is not None:
+                elsewhere = np.linalg.norm(est[i] - pose[:3, 3]) > rival_m
             else:
-                elsewhere = m.place != place
-            if elsewhere:  # keys are sorted: the first one elsewhere is the best rival
-                rival = kk
+                elsewhere = matches[i].place != place
+            if elsewhere:  # in ranking order: the first one elsewhere is the best rival
+                rival = float(key[i])
                 break
         x = {
             "bias": 1.0,

@@ -110,6 +110,10 @@ class VerifyConfig:
         if self.inlier_rel < 0 or self.min_spread_m < 0 or self.refine_iterations < 0:
             raise ValueError("inlier_rel, min_spread_m and refine_iterations must be non-negative")
 
+    def rank_key(self, support: np.ndarray | float, similarity: np.ndarray | float) -> np.ndarray | float:
+        """The re-ranking key of candidates: ``support + similarity_weight * similarity``."""
+        return support + self.similarity_weight * similarity
+
     def to_json(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
 
