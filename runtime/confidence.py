@@ -199,15 +199,18 @@ class Streams:
     def check_name(self, name: str) -> str:
         """``name`` if it is a valid stream name that can be observed now, else ValueError saying why
         (``StreamLimitError`` for a new stream beyond ``max_streams``)."""
-        if not isinstance(name, str) or not name:
-            raise ValueError("stream must be a non-empty string")
-        if len(name) > self.config.max_name_length:
-            raise ValueError(f"stream name is {len(name)} characters; at most {self.config.max_name_length}")
+        self._check_text(name)
         with self._lock:
             self._expire(self._clock())
             if name not in self._streams and len(self._streams) >= self.config.max_streams:
                 raise StreamLimitError(self._full())
         return name
+
+    def _check_text(self, name: str) -> None:
+        if not isinstance(name, str) or not name:
+            raise ValueError("stream must be a non-empty string")
+        if len(name) > self.config.max_name_length:
+            raise ValueError(f"stream name is {len(name)} characters; at most {self.config.max_name_length}")
 
     def _full(self) -> str:
         return (
@@ -235,8 +238,7 @@ class Streams:
     def observe(self, name: str, position: np.ndarray | None, place: int, frame_logit: float) -> dict[str, float]:
         """Record this frame's answer in stream ``name`` and return the stream features comparing it with
         the stream's earlier answers (``STREAM_FEATURES`` but the bias and the frame's place margin)."""
-        if not isinstance(name, str) or not name or len(name) > self.config.max_name_length:
-            self.check_name(name)  # raises, saying why
+        self._check_text(name)
         cfg = self.config
         with self._lock:
             now = self._clock()
