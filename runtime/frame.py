@@ -18,6 +18,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+#: Where a frame's semantic labels come from (``Recognizer``, ``vpr-db``, ``vpr-graphs``): ``"auto"`` its own
+#: label image where it has one, else a segmenter; ``"frame"`` its label image only; ``"segmenter"`` always
+#: a segmenter. Here, in the module every reader imports, so that no CLI loads onnxruntime to name them.
+LABEL_SOURCES = ("auto", "frame", "segmenter")
+
 
 @dataclass(frozen=True)
 class Intrinsics:

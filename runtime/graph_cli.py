@@ -23,6 +23,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from vpr.runtime.frame import LABEL_SOURCES
 from vpr.runtime.graph import FEATURE_SETS, GRAPH_PRESETS, NO_DEPTH, GraphConfig
 
 if TYPE_CHECKING:
@@ -30,8 +31,6 @@ if TYPE_CHECKING:
 
     from vpr.runtime.frame import Frame
     from vpr.runtime.readers import Dataset
-
-LABEL_SOURCES = ("auto", "frame", "segmenter")  # as vpr.runtime.recognizer's (not imported: it loads onnxruntime)
 
 
 def _names(text: str) -> set[str]:

@@ -43,7 +43,7 @@ import numpy as np
 
 from vpr.runtime.confidence import MARGIN_CLIP_M, RIVAL_M, ConfidenceModel, Streams, logit
 from vpr.runtime.embedder import Embedder
-from vpr.runtime.frame import Frame
+from vpr.runtime.frame import LABEL_SOURCES, Frame
 from vpr.runtime.graph import SceneGraph, build_graph
 from vpr.runtime.metrics import match_probability
 from vpr.runtime.placedb import Match, PlaceDB
@@ -52,7 +52,6 @@ from vpr.runtime.verify import Structure, Verification, VerifyConfig, unchecked,
 
 # "segment" is 0 for a frame that brings its labels, "verify" 0 with verification off
 STAGES = ("segment", "graph", "embed", "query", "verify")
-LABEL_SOURCES = ("auto", "frame", "segmenter")
 
 
 @dataclass(frozen=True)
