@@ -93,8 +93,6 @@ def calibrate(
     if not len(db):
         raise ValueError("none of the map frames has a place label")
 
-    rival_m = RIVAL_M
-
     def run(streams: bool) -> list[dict]:
         rows = []
         for seq, cam in sets:
@@ -106,7 +104,7 @@ def calibrate(
                 r = rec.recognize(frame, stream=name if streams else None)
                 right = r.place == frame.meta.place
                 if r.pose is not None and frame.pose is not None:  # where it says it is, whatever the label
-                    located = bool(np.linalg.norm(r.pose[:3, 3] - frame.pose[:3, 3]) <= rival_m)
+                    located = bool(np.linalg.norm(r.pose[:3, 3] - frame.pose[:3, 3]) <= RIVAL_M)
                 else:
                     located = right
                 margin = r.confidence_features["place_margin_m"]
@@ -125,7 +123,7 @@ def calibrate(
     if len({row["right"] for row in on_pose}) == 2:  # some labels right and some wrong: something to fit
         xb = np.array([[1.0, row["margin"]] for row in on_pose])
         border = tuple(float(w) for w in fit_logistic(xb, [row["right"] for row in on_pose], L2))
-    rec.confidence_model = ConfidenceModel(frame=tuple(float(w) for w in frame), border=border, rival_m=rival_m)
+    rec.confidence_model = ConfidenceModel(frame=tuple(float(w) for w in frame), border=border, rival_m=RIVAL_M)
     # 2. the stream location factor, from the queries sent as streams with that frame confidence (which the
     # streams' ranking prior and agreement features use)
     srows = run(streams=True)

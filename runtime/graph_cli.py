@@ -165,25 +165,18 @@ def dataset_segmenter(
 
 
 def save_viz(frame: Frame, labels: np.ndarray, source: str, config: GraphConfig, out: Path):
-    """Draw the graph of ``labels`` over ``frame`` (``graph_viz.draw_graph``), say where the labels came
-    from in the picture, and write the PNG; returns the graph."""
-    import cv2
-
+    """Draw the graph of ``labels`` over ``frame`` (``graph_viz.save_graph_png``), saying in the picture
+    where the labels came from; returns the graph."""
     from vpr.runtime.graph import build_graph
-    from vpr.runtime.graph_viz import draw_graph
-    from vpr.runtime.viz import put_text
+    from vpr.runtime.graph_viz import save_graph_png
 
     graph = build_graph(labels, frame.depth, frame.intrinsics, config)
-    img = draw_graph(replace(frame, labels=labels), graph)
     text = "labels: " + (
         "the frame's label image"
         if source == "frame"
         else source + (" (the frame has none)" if frame.labels is None else "")
     )
-    put_text(img, text, (8, 42), 0.5)  # below draw_graph's line of counts
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {out}")
+    save_graph_png(replace(frame, labels=labels), graph, out, caption=text)
     return graph
 
 

@@ -11,6 +11,7 @@ import numpy as np
 from vpr.runtime.classes import colorize, palette
 from vpr.runtime.frame import Frame
 from vpr.runtime.graph import SceneGraph
+from vpr.runtime.viz import put_text
 
 
 def draw_graph(frame: Frame, graph: SceneGraph, scale: int = 2) -> np.ndarray:
@@ -36,9 +37,14 @@ def draw_graph(frame: Frame, graph: SceneGraph, scale: int = 2) -> np.ndarray:
     return img
 
 
-def save_graph_png(frame: Frame, graph: SceneGraph, out: str | Path) -> Path:
+def save_graph_png(frame: Frame, graph: SceneGraph, out: str | Path, caption: str | None = None) -> Path:
+    """Write ``draw_graph``'s picture to ``out`` (a PNG), with ``caption`` as a line of text under its
+    counts; returns the path."""
     out = Path(out)
+    img = draw_graph(frame, graph)
+    if caption:
+        put_text(img, caption, (8, 42), 0.5)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), cv2.cvtColor(draw_graph(frame, graph), cv2.COLOR_RGB2BGR)):
+    if not cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
         raise OSError(f"could not write {out}")
     return out
