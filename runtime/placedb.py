@@ -136,6 +136,9 @@ class PlaceDB:
         # 5x slower than searching the cached copy (100k x 256: 32 ms vs 6.5 ms on one core), at the price
         # of the float32 copy's memory while the database is being queried.
         self._search32: np.ndarray | None = None
+        # place_at's index of the rows with a pose: (rows, camera positions [M, 3], places), made by its first
+        # call after a change and dropped by add, remove and load
+        self._posed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._path: Path | None = None
         self._file_bytes: int | None = None
 
@@ -275,13 +278,16 @@ class PlaceDB:
         p = _as_float_array(position, "position")
         if p.shape != (3,) or not np.isfinite(p).all():
             raise ValueError(f"position must be 3 finite numbers, got {p.shape}")
-        rows = np.flatnonzero(self.has_pose)
+        if self._posed is None:
+            rows = np.flatnonzero(self.has_pose)
+            self._posed = (rows, np.ascontiguousarray(self._poses[rows, :3, 3]), self._places[rows].copy())
+        rows, positions, places = self._posed
         if not len(rows):
             return None
-        d = np.linalg.norm(self._poses[rows, :3, 3] - p, axis=1)
+        d = np.sqrt(((positions - p) ** 2).sum(axis=1))
         i = int(np.argmin(d))
-        place = int(self._places[rows[i]])
-        other = d[self._places[rows] != place]
+        place = int(places[i])
+        other = d[places != place]
         margin = float(other.min() - d[i]) if len(other) else math.inf
         return int(rows[i]), place, margin
 
@@ -356,6 +362,7 @@ class PlaceDB:
         self._meta.extend(meta)
         self._struct.extend(structs)
         self._n = b
+        self._posed = None
         self._next_id += n
         return ids
 
@@ -384,6 +391,7 @@ class PlaceDB:
         self._struct = [self._struct[i] for i in keep]
         self._search32 = None
         self._n = len(keep)
+        self._posed = None
         return removed
 
     # ------------------------------------------------------------------ search
@@ -688,6 +696,7 @@ class PlaceDB:
         self._meta = meta
         self._struct = _unpack_structures(a, n, path) if int(a["format_version"]) >= 2 else [None] * n
         self._n = n
+        self._posed = None
         self._next_id = next_id
 
 

@@ -605,3 +605,17 @@ def test_matches_of_rows_equal_match_and_can_share_metadata():
         db.matches([1, 2], [0.1])
     with pytest.raises(IndexError):
         db.matches([10], [0.1])
+
+
+def test_place_at_follows_adds_and_removes():
+    db = PlaceDB(D, "gin-test")
+    poses = np.tile(np.eye(4), (2, 1, 1))
+    poses[:, 0, 3] = [0.0, 10.0]
+    db.add(np.eye(D)[:2], [0, 1], poses)
+    assert db.place_at([4.0, 0.0, 0.0])[:2] == (0, 0)
+    near = np.eye(4)
+    near[0, 3] = 4.5
+    (new,) = db.add(np.eye(D)[2], 2, near)
+    assert db.place_at([4.0, 0.0, 0.0])[:2] == (2, 2)  # the new entry, not the cached index
+    db.remove(entry_ids=[new])
+    assert db.place_at([4.0, 0.0, 0.0])[:2] == (0, 0)
