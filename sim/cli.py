@@ -24,6 +24,16 @@ def _names(text: str) -> tuple[str, ...]:
     return names
 
 
+def _metres(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated metres such as 0,3.0, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected comma-separated metres such as 0,3.0")
+    return values
+
+
 def _generate_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="vpr-sim",
@@ -36,7 +46,8 @@ def _generate_parser() -> argparse.ArgumentParser:
         choices=sorted(PRESETS),
         default="tiny",
         help="size of the dataset: tiny (seconds, for tests), small (~3,200 frames), "
-        "paper (~10,000 frames, 100 places, like the paper's Table 1)",
+        "revisits (small's 40 places, ~9,600 frames: dawn, day, night, fog, and dawn again from turned cameras "
+        "and in the next lane), paper (~10,000 frames, 100 places, like the paper's Table 1)",
     )
     p.add_argument("--seed", type=int, default=0, help="world and sensor seed; the same seed writes the same bytes")
     p.add_argument("--out", type=Path, required=True, help="output folder (empty, new, or an earlier vpr-sim dataset)")
@@ -52,7 +63,20 @@ def _generate_parser() -> argparse.ArgumentParser:
         default=None,
         help=f"comma-separated seasons, cycled over the traversals (of {', '.join(SEASONS)})",
     )
-    p.add_argument("--cameras", type=_names, default=None, help=f"comma-separated cameras (of {', '.join(CAMERAS)})")
+    p.add_argument(
+        "--cameras",
+        type=_names,
+        default=None,
+        help=f"comma-separated cameras (of {', '.join(CAMERAS)}, and yawN / yaw-N: the forward camera turned "
+        "N degrees left / right, for example yaw30,yaw-30)",
+    )
+    p.add_argument(
+        "--lanes",
+        type=_metres,
+        default=None,
+        help="comma-separated metres to the left of the own lane, cycled over the traversals like --seasons "
+        "(for example --conditions dawn,night,dawn --lanes 0,0,3: the last drive in the next lane)",
+    )
     p.add_argument(
         "--no-labels",
         action="store_true",
@@ -79,7 +103,7 @@ def _contact_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:
     overrides: dict[str, object] = {"seed": args.seed, "labels": not args.no_labels}
-    for key in ("conditions", "seasons", "cameras"):
+    for key in ("conditions", "seasons", "cameras", "lanes"):
         value = getattr(args, key)
         if value is not None:
             overrides[key] = value

@@ -7,6 +7,7 @@ same bytes. ``PRESETS`` holds the named ones the CLI offers (``vpr-sim --preset`
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import asdict, dataclass, field, replace
 
 #: Appearance conditions. Each traversal of the route is driven under one of them.
@@ -14,8 +15,11 @@ CONDITIONS = ("day", "dawn", "night", "fog")
 #: Seasons change the vegetation (foliage colour and size, bare trees in winter) and the ground.
 SEASONS = ("spring", "summer", "autumn", "winter")
 #: Cameras on the vehicle: forward, left (90 degrees to the left, as SYNTHIA's Omni_L) and an aerial
-#: camera looking straight down from above the vehicle (as AirSim's downward view).
+#: camera looking straight down from above the vehicle (as AirSim's downward view). Besides these,
+#: ``yawN`` is the forward camera turned N whole degrees to the left (``yaw-N``: to the right), N in
+#: 1..179: a robot that revisits a place with another heading (``camera_yaw_deg``).
 CAMERAS = ("forward", "left", "down")
+YAW_CAMERA = re.compile(r"yaw(-?[1-9][0-9]*)")
 
 
 @dataclass(frozen=True)
@@ -148,6 +152,9 @@ class SimConfig:
     conditions: tuple[str, ...] = ("day", "night")
     seasons: tuple[str, ...] = ("summer", "autumn")  # one per traversal (cycled if shorter)
     cameras: tuple[str, ...] = ("forward", "left")
+    # Metres to the left of the vehicle's own lane that each traversal drives (cycled like ``seasons``):
+    # 0 is the own lane, 3.0 the next lane towards the centre line (a revisit in another lane).
+    lanes: tuple[float, ...] = (0.0,)
     labels: bool = True  # write label images; False: an RGB-D-only dataset, as a robot records one
     camera: CameraConfig = field(default_factory=CameraConfig)
     depth: DepthSensor = field(default_factory=DepthSensor)
@@ -156,13 +163,27 @@ class SimConfig:
     def __post_init__(self) -> None:
         _check_names("condition", self.conditions, CONDITIONS)
         _check_names("season", self.seasons, SEASONS)
-        _check_names("camera", self.cameras, CAMERAS)
+        for cam in self.cameras:
+            camera_yaw_deg(cam)
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"cameras repeat: {', '.join(self.cameras)}")
         if not self.conditions:
             raise ValueError("at least one condition (traversal) is needed")
         if not self.cameras:
             raise ValueError("at least one camera is needed")
         if not self.seasons:
             raise ValueError("at least one season is needed")
+        if not self.lanes:
+            raise ValueError("at least one lane is needed (0.0: the vehicle's own lane)")
+        w = self.world
+        margin = 1.0  # the vehicle's centre stays this far inside the road's edge
+        lo, hi = w.lane_offset - (w.road_width / 2 - margin), w.lane_offset + (w.road_width / 2 - margin)
+        for lane in self.lanes:
+            if not (math.isfinite(lane) and lo <= lane <= hi):
+                raise ValueError(
+                    f"lane {lane} m would leave the road: lanes are metres to the left of the own lane, "
+                    f"from {lo:g} to {hi:g} for a {w.road_width:g} m road driven {w.lane_offset:g} m right of its centre"
+                )
         if self.num_places < 1:
             raise ValueError(f"num_places must be at least 1, got {self.num_places}")
         if not (self.place_spacing > 0 and self.frame_step > 0):
@@ -190,7 +211,12 @@ class SimConfig:
     def traversals(self) -> list[Traversal]:
         """One traversal per condition, in order; seasons cycle through ``seasons``."""
         return [
-            Traversal(index=i, condition=c, season=self.seasons[i % len(self.seasons)])
+            Traversal(
+                index=i,
+                condition=c,
+                season=self.seasons[i % len(self.seasons)],
+                lane=float(self.lanes[i % len(self.lanes)]),
+            )
             for i, c in enumerate(self.conditions)
         ]
 
@@ -200,15 +226,42 @@ class SimConfig:
 
 @dataclass(frozen=True)
 class Traversal:
-    """One drive along the route: its condition, season and (through ``index``) its changes."""
+    """One drive along the route: its condition, season, lane and (through ``index``) its changes."""
 
     index: int
     condition: str
     season: str
+    lane: float = 0.0  # metres to the left of the own lane
 
     @property
     def name(self) -> str:
-        return f"t{self.index:02d}-{self.condition}-{self.season}"
+        """``t00-dawn-spring``; a traversal in another lane ends in its shift, ``t04-dawn-spring-lane+3``."""
+        base = f"t{self.index:02d}-{self.condition}-{self.season}"
+        return base if self.lane == 0 else f"{base}-lane{self.lane:+g}"
+
+
+def camera_yaw_deg(name: str) -> float | None:
+    """How far a level camera ``name`` is turned left of the driving direction, in degrees (forward 0,
+    left 90, ``yawN`` N); ``None`` for the aerial ``down`` camera. Unknown names raise ``ValueError``."""
+    if name in ("forward", "left"):
+        return 0.0 if name == "forward" else 90.0
+    if name == "down":
+        return None
+    m = YAW_CAMERA.fullmatch(name)
+    if m is None or not 1 <= abs(int(m.group(1))) <= 179:
+        raise ValueError(
+            f"unknown camera {name!r}; valid: {', '.join(CAMERAS)}, or yawN / yaw-N "
+            "(the forward camera turned N degrees left / right, N from 1 to 179)"
+        )
+    return float(m.group(1))
+
+
+def camera_key(name: str) -> int:
+    """A stable number for each camera: its order in datasets and its part of the frames' noise seeds
+    (forward 0, left 1, down 2, as they always were; ``yawN`` 100 + N mod 360)."""
+    if name in CAMERAS:
+        return CAMERAS.index(name)
+    return 100 + int(camera_yaw_deg(name)) % 360
 
 
 def _check_names(what: str, given: tuple[str, ...], valid: tuple[str, ...]) -> None:
@@ -227,6 +280,18 @@ PRESETS: dict[str, SimConfig] = {
         frame_step=1.0,
         conditions=("dawn", "day", "night", "fog"),
         seasons=("spring", "summer", "autumn", "winter"),
+    ),
+    # Revisits as robots make them (for evaluation): small's 40 places driven dawn, day, night, fog, dawn
+    # again in the own lane and dawn in the next lane (3 m to the left), each with the forward and left
+    # cameras and the forward camera turned 30 degrees either way: 6 x 400 x 4 = 9,600 frames.
+    "revisits": SimConfig(
+        preset="revisits",
+        num_places=40,
+        frame_step=1.0,
+        conditions=("dawn", "day", "night", "fog", "dawn", "dawn"),
+        seasons=("spring", "summer", "autumn", "winter", "spring", "spring"),
+        lanes=(0.0, 0.0, 0.0, 0.0, 0.0, 3.0),
+        cameras=("forward", "left", "yaw30", "yaw-30"),
     ),
     # Like the paper's Table 1: 100 places, 10,000 frames (1,250 per traversal and camera). The
     # traversals mirror its SYNTHIA choice (Dawn, Summer, Night, Fog).

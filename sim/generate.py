@@ -29,7 +29,7 @@ from tqdm import tqdm
 from vpr.runtime import code_version
 from vpr.runtime.classes import class_table_json
 from vpr.runtime.readers.sim import COLUMNS, FORMAT_NAME, KNOWN_VERSIONS
-from vpr.sim.config import CAMERAS, SimConfig, Traversal
+from vpr.sim.config import SimConfig, Traversal, camera_key
 from vpr.sim.render import Renderer
 from vpr.sim.route import VehiclePose, camera_pose, frame_arclengths, vehicle_poses
 from vpr.sim.world import build_world
@@ -85,7 +85,7 @@ def generate_dataset(
                 rows.extend(chunk)
                 bar.update(len(chunk))
     bar.close()
-    rows.sort(key=lambda r: (r["sequence"], CAMERAS.index(r["camera"]), int(r["index"])))
+    rows.sort(key=lambda r: (r["sequence"], camera_key(r["camera"]), int(r["index"])))
     _write_manifest(out / "manifest.csv", rows)
     _write_json(out / "dataset.json", _dataset_json(config, complete=True))
     return out
@@ -148,10 +148,17 @@ def _dataset_json(config: SimConfig, complete: bool) -> dict:
         "num_places": config.num_places,
         "frames_per_traversal": config.frames_per_traversal,
         "classes": class_table_json(),
-        "sequences": [{"name": t.name, "condition": t.condition, "season": t.season} for t in config.traversals()],
+        "sequences": [_sequence_json(t) for t in config.traversals()],
         "cameras": list(config.cameras),
         "config": config.to_json(),
     }
+
+
+def _sequence_json(t: Traversal) -> dict:
+    seq = {"name": t.name, "condition": t.condition, "season": t.season}
+    if t.lane:
+        seq["lane_m"] = t.lane  # metres to the left of the own lane
+    return seq
 
 
 def _write_json(path: Path, obj: dict) -> None:
@@ -190,7 +197,7 @@ def _render_job(job: _Job) -> list[dict[str, str]]:
     rows = []
     for i in range(job.start, job.stop):
         pose = camera_pose(poses[i], cam, config)
-        rng = np.random.default_rng([config.seed, 4, tr.index, CAMERAS.index(cam), i])
+        rng = np.random.default_rng([config.seed, 4, tr.index, camera_key(cam), i])
         frame = renderer.render(pose, rng)
         name = f"{i:06d}.png"
         _imwrite(base / rel["rgb"] / name, cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vpr.sim.config import SimConfig, Traversal, WorldConfig
+from vpr.sim.config import SimConfig, Traversal, WorldConfig, camera_yaw_deg
 
 ROW_BLOCKS = 3  # blocks per serpentine row
 
@@ -116,7 +116,8 @@ class VehiclePose:
 
 
 def vehicle_poses(route: Route, config: SimConfig, traversal: Traversal) -> list[VehiclePose]:
-    """Where the vehicle is at each frame of ``traversal``: on the nominal route plus deviations."""
+    """Where the vehicle is at each frame of ``traversal``: on the nominal route, shifted ``traversal.lane``
+    metres to the left, plus deviations."""
     s_nom = frame_arclengths(config)
     rng = np.random.default_rng([config.seed, 11, traversal.index])
     if traversal.index == 0:  # the first traversal drives the nominal path: the reference drive
@@ -127,30 +128,33 @@ def vehicle_poses(route: Route, config: SimConfig, traversal: Traversal) -> list
     s = s_nom + rng.uniform(-jitter, jitter, size=len(s_nom))
     xy, h = route.at(s)
     right = np.stack([h[:, 1], -h[:, 0]], axis=1)
-    lateral = lat_amp * np.sin(2 * math.pi * s / 37.0 + ph1)
+    lateral = lat_amp * np.sin(2 * math.pi * s / 37.0 + ph1) - traversal.lane
     xy = xy + right * lateral[:, None]
     yaw = np.arctan2(h[:, 1], h[:, 0]) + yaw_amp * np.sin(2 * math.pi * s / 23.0 + ph2)
     return [VehiclePose(xy=xy[i], yaw=float(yaw[i])) for i in range(len(s))]
 
 
 def camera_pose(vehicle: VehiclePose, camera: str, config: SimConfig) -> np.ndarray:
-    """4x4 camera-to-world matrix (OpenCV camera axes) of ``camera`` on the vehicle."""
+    """4x4 camera-to-world matrix (OpenCV camera axes) of ``camera`` on the vehicle.
+
+    ``left`` looks 90 degrees left (its forward is the vehicle's left), ``yawN`` N degrees left of the
+    driving direction (``yaw90`` has ``left``'s pose); ``down`` looks straight down from
+    ``down_altitude``, the image's top towards the driving direction.
+    """
+    turn = camera_yaw_deg(camera)  # raises on unknown names
     c, s = math.cos(vehicle.yaw), math.sin(vehicle.yaw)
     fwd = np.array([c, s, 0.0])
     right = np.array([s, -c, 0.0])
     down = np.array([0.0, 0.0, -1.0])
     x, y = vehicle.xy
-    if camera == "forward":
-        axes = (right, down, fwd)
-        z = config.camera.mount_height
-    elif camera == "left":  # looks 90 degrees left: its forward is the vehicle's left, -right
-        axes = (fwd, down, -right)
-        z = config.camera.mount_height
-    elif camera == "down":  # looks straight down, image top towards the driving direction
+    if turn is None:
         axes = (right, -fwd, down)
         z = config.camera.down_altitude
     else:
-        raise ValueError(f"unknown camera {camera!r}; valid: forward, left, down")
+        a = vehicle.yaw + math.radians(turn)
+        look = np.array([math.cos(a), math.sin(a), 0.0])
+        axes = (np.array([look[1], -look[0], 0.0]), down, look)
+        z = config.camera.mount_height
     pose = np.eye(4)
     pose[:3, 0], pose[:3, 1], pose[:3, 2] = axes
     pose[:3, 3] = (x, y, z)

@@ -109,8 +109,13 @@ def build_world(config: SimConfig, traversal: Traversal) -> Scene:
     route = build_route(config.route_length, config.world)
     builder = SceneBuilder()
     lamps = _static_world(builder, config, traversal.season)
-    samples = route.xy[:: max(1, len(route.xy) // 2000)]
-    _dynamic_objects(builder, config, traversal, samples)
+    every = max(1, len(route.xy) // 2000)
+    samples = route.xy[::every]
+    driven = samples
+    if traversal.lane:  # keep the other lane clear too: the vehicle drives there on this traversal
+        h = route.heading[::every]
+        driven = np.concatenate([samples, samples - np.stack([h[:, 1], -h[:, 0]], axis=1) * traversal.lane])
+    _dynamic_objects(builder, config, traversal, driven)
     builder.keep_near(samples, VISIBLE_RADIUS)
     return Scene(mesh=builder.build(), lamps=lamps, route=route)
 

@@ -1,6 +1,6 @@
 import pytest
 
-from vpr.sim.config import PRESETS, SimConfig, preset
+from vpr.sim.config import PRESETS, SimConfig, camera_key, camera_yaw_deg, preset
 
 
 def test_presets_have_the_sizes_the_docs_promise():
@@ -28,6 +28,13 @@ def test_traversals_cycle_seasons_and_name_themselves():
         ("seasons", ("monsoon",), "unknown season 'monsoon'"),
         ("conditions", (), "at least one condition"),
         ("frame_step", 20.0, "some places would get no frame"),
+        ("cameras", ("yaw0",), "unknown camera 'yaw0'"),
+        ("cameras", ("yaw180",), "N from 1 to 179"),
+        ("cameras", ("yaw+30",), "unknown camera 'yaw\\+30'"),
+        ("cameras", ("yaw30", "yaw30"), "cameras repeat"),
+        ("lanes", (9.0,), "lane 9.0 m would leave the road"),
+        ("lanes", (float("nan"),), "would leave the road"),
+        ("lanes", (), "at least one lane"),
     ],
 )
 def test_bad_configs_are_refused_by_name(field, value, message):
@@ -35,8 +42,29 @@ def test_bad_configs_are_refused_by_name(field, value, message):
         preset("tiny", **{field: value})
 
 
+def test_turned_cameras_and_lanes():
+    assert [camera_yaw_deg(c) for c in ("forward", "left", "yaw30", "yaw-30", "yaw90", "down")] == [
+        0.0,
+        90.0,
+        30.0,
+        -30.0,
+        90.0,
+        None,
+    ]
+    # The old cameras keep their keys (and so their frames' noise); turned cameras get keys of their own.
+    keys = [camera_key(c) for c in ("forward", "left", "down", "yaw30", "yaw-30", "yaw90")]
+    assert keys[:3] == [0, 1, 2] and len(set(keys)) == len(keys)
+    cfg = preset("tiny", conditions=("day", "night", "day"), lanes=(0.0, 0.0, 3.0))
+    assert [t.name for t in cfg.traversals()] == ["t00-day-summer", "t01-night-autumn", "t02-day-summer-lane+3"]
+    assert [t.lane for t in cfg.traversals()] == [0.0, 0.0, 3.0]
+    rev = PRESETS["revisits"]
+    assert rev.num_places == PRESETS["small"].num_places
+    assert {"yaw30", "yaw-30", "forward", "left"} == set(rev.cameras)
+    assert [t.lane for t in rev.traversals()].count(3.0) == 1
+
+
 def test_unknown_preset_lists_the_valid_ones():
-    with pytest.raises(ValueError, match="valid: tiny, small, paper"):
+    with pytest.raises(ValueError, match="valid: tiny, small, revisits, paper"):
         preset("huge")
 
 

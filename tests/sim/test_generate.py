@@ -34,6 +34,29 @@ def test_same_seed_same_bytes_whatever_the_worker_count(tiny, tmp_path):
     assert _digest(other)["manifest.csv"] != _digest(tiny)["manifest.csv"]
 
 
+def test_turned_cameras_and_another_lane_are_written_deterministically(tiny, tmp_path):
+    cfg = preset("tiny", seed=1, cameras=("forward", "yaw30", "yaw-30"), conditions=("day", "day"), lanes=(0.0, 3.0))
+    out = generate_dataset(cfg, tmp_path / "turned", workers=2, progress=False)
+    again = generate_dataset(cfg, tmp_path / "again", workers=1, progress=False)
+    assert _digest(again) == _digest(out)
+    ds = open_dataset(out)
+    assert set(ds.cameras) == {"forward", "yaw30", "yaw-30"}
+    assert set(ds.sequences) == {"t00-day-summer", "t01-day-autumn-lane+3"}
+    # The forward camera of the unchanged traversal writes the bytes it always wrote.
+    old = _digest(tiny)
+    new = _digest(out)
+    for name, digest in new.items():
+        if name.startswith("t00-day-summer/forward/"):
+            assert old[name] == digest, name
+    by_key = {(r.meta.sequence, r.meta.camera, r.meta.index): r for r in ds.records}
+    for (seq, cam, idx), r in by_key.items():
+        fwd = by_key[(seq, "forward", idx)]
+        assert r.meta.place == fwd.meta.place  # place labels do not depend on the camera
+        np.testing.assert_allclose(r.pose_matrix()[:3, 3], fwd.pose_matrix()[:3, 3])
+    meta = json.loads((out / "dataset.json").read_text())
+    assert [s.get("lane_m", 0.0) for s in meta["sequences"]] == [0.0, 3.0]
+
+
 def test_the_dataset_reads_back_with_ground_truth_places(tiny):
     ds = open_dataset(tiny)
     assert isinstance(ds, SimDataset)
