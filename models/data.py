@@ -50,7 +50,8 @@ def feature_columns(file_config: GraphConfig, features: str) -> tuple[list[int],
     if missing:
         raise ValueError(
             f"the graph file has {file_config.features!r} features, which lack {', '.join(missing)} "
-            f"needed for {features!r}; build the graphs with --features full"
+            f"needed for {features!r}; build the graphs with --features "
+            f"{'full' if set(want) <= set(feature_names(GraphConfig(no_depth=file_config.no_depth))) else features}"
         )
     return [have.index(n) for n in want], want
 

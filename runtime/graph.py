@@ -30,11 +30,17 @@ Definitions (followed exactly by the fast path here and by the literal reference
   nodes, and truncation keeps them (``dropped`` counts the rest).
 - **Node features** (eq. 3), ``features`` of ``GraphConfig``:
   ``full``: ``onehot(label), X, Y, Z, x, y, w, h, a``; ``semantic``: ``onehot(label), X, Y, Z``;
-  ``geometric``: ``X, Y, Z, x, y, w, h, a``; plus ``has_depth`` last when ``no_depth="keep"``.
+  ``geometric``: ``X, Y, Z, x, y, w, h, a``; ``invariant`` (ours, beside the paper's): features that
+  do not move when a level camera turns about the vertical axis, ``onehot(label), Y, R, aw, ah, fill,
+  elen``: the height ``Y``, the horizontal range ``R = hypot(X, Z)``, the box's angular width and height
+  (radians between its outer pixel edges, ``atan((x + w - 1/2 - cx) / fx) - atan((x - 1/2 - cx) / fx)``
+  and the same in ``y, h, cy, fy``), ``fill = a / (w h)``, and ``elen``, the mean 3-D length of the
+  node's edges (0 without edges or depth; computed before ``kmax`` truncation). Plus ``has_depth`` last
+  when ``no_depth="keep"``.
   ``onehot`` spans the whole class table (``NUM_CLASSES`` entries, ignored classes included, so the
   layout does not depend on the ignore list). Normalisation, so one model serves several resolutions:
-  ``X, Y, Z`` divided by ``xyz_scale`` metres; ``x, w`` by the image width; ``y, h`` by the height;
-  ``a`` by width * height. ``feature_names(config)`` lists the columns.
+  ``X, Y, Z, R, elen`` divided by ``xyz_scale`` metres; ``x, w`` by the image width; ``y, h`` by the
+  height; ``a`` by width * height. ``feature_names(config)`` lists the columns.
 
 The padded dense form the exported model takes is specified in ``docs/graph-contract.md``.
 """
@@ -51,9 +57,10 @@ import numpy as np
 from vpr.runtime.classes import CLASS_NAMES, DEFAULT_IGNORE, NUM_CLASSES
 from vpr.runtime.frame import Intrinsics
 
-FEATURE_SETS = ("full", "semantic", "geometric")
+FEATURE_SETS = ("full", "semantic", "geometric", "invariant")
 NO_DEPTH = ("drop", "keep")
 _GEOMETRIC = ("x", "y", "w", "h", "a")
+_INVARIANT = ("Y", "R", "aw", "ah", "fill", "elen")
 
 
 @dataclass(frozen=True)
@@ -123,6 +130,7 @@ def feature_names(config: GraphConfig) -> list[str]:
         "full": [*onehot, "X", "Y", "Z", *_GEOMETRIC],
         "semantic": [*onehot, "X", "Y", "Z"],
         "geometric": ["X", "Y", "Z", *_GEOMETRIC],
+        "invariant": [*onehot, *_INVARIANT],
     }[config.features]
     return names + (["has_depth"] if config.no_depth == "keep" else [])
 
@@ -508,7 +516,7 @@ def assemble(
     labels = blobs.label[order]
     boxes = blobs.box[order]
     carea = blobs.contour_area[order]
-    feats = _features(labels, xyz, boxes, carea, (w, h), config)
+    feats = _features(labels, xyz, boxes, carea, (w, h), K, e, config)
     g = SceneGraph(
         labels=labels,
         uv=uv.astype(np.float32),
@@ -530,6 +538,8 @@ def _features(
     boxes: np.ndarray,
     carea: np.ndarray,
     size: tuple[int, int],
+    K: Intrinsics,
+    edges: np.ndarray,
     config: GraphConfig,
 ) -> np.ndarray:
     w, h = size
@@ -538,10 +548,34 @@ def _features(
     pos = np.where(has[:, None], xyz, 0.0) / config.xyz_scale
     onehot = np.zeros((n, NUM_CLASSES), dtype=np.float64)
     onehot[np.arange(n), labels] = 1.0
-    geo = np.stack(
-        [boxes[:, 0] / w, boxes[:, 1] / h, boxes[:, 2] / w, boxes[:, 3] / h, carea / (w * h)], axis=1
-    ).reshape(n, 5)
-    cols = {"full": [onehot, pos, geo], "semantic": [onehot, pos], "geometric": [pos, geo]}[config.features]
+    if config.features == "invariant":
+        cols = [onehot, _invariant(pos, boxes.astype(np.float64), carea, K, edges, n)]
+    else:
+        geo = np.stack(
+            [boxes[:, 0] / w, boxes[:, 1] / h, boxes[:, 2] / w, boxes[:, 3] / h, carea / (w * h)], axis=1
+        ).reshape(n, 5)
+        cols = {"full": [onehot, pos, geo], "semantic": [onehot, pos], "geometric": [pos, geo]}[config.features]
     if config.no_depth == "keep":
         cols = [*cols, has[:, None].astype(np.float64)]
     return np.concatenate(cols, axis=1).astype(np.float32)
+
+
+def _invariant(
+    pos: np.ndarray, boxes: np.ndarray, carea: np.ndarray, K: Intrinsics, edges: np.ndarray, n: int
+) -> np.ndarray:
+    """The ``invariant`` columns ``Y, R, aw, ah, fill, elen`` (module docstring); ``pos`` is already
+    scaled, with zeros where a blob has no depth."""
+    fx, fy, cx, cy = K.as_tuple()
+    x, y, bw, bh = boxes.T
+    aw = np.arctan((x + bw - 0.5 - cx) / fx) - np.arctan((x - 0.5 - cx) / fx)
+    ah = np.arctan((y + bh - 0.5 - cy) / fy) - np.arctan((y - 0.5 - cy) / fy)
+    fill = carea / np.maximum(bw * bh, 1.0)
+    total, count = np.zeros(n), np.zeros(n)
+    if len(edges):
+        d = np.linalg.norm(pos[edges[:, 0]] - pos[edges[:, 1]], axis=1)
+        both = (pos[edges, 2] > 0).all(axis=1)  # a blob without depth has no position to measure to
+        for end in (0, 1):
+            np.add.at(total, edges[both, end], d[both])
+            np.add.at(count, edges[both, end], 1.0)
+    elen = np.divide(total, count, out=np.zeros(n), where=count > 0)
+    return np.stack([pos[:, 1], np.hypot(pos[:, 0], pos[:, 2]), aw, ah, fill, elen], axis=1).reshape(n, 6)

@@ -68,7 +68,12 @@ def parser() -> argparse.ArgumentParser:
         help="dt: metres between touching blobs' 3-D positions below which they are joined ('inf': no distance test)",
     )
     p.add_argument("--kmax", type=int, help="keep at most this many nodes, the largest (0: keep all)")
-    p.add_argument("--features", choices=FEATURE_SETS, help="node features: full, semantic or geometric")
+    p.add_argument(
+        "--features",
+        choices=FEATURE_SETS,
+        help="node features: full (the paper's), semantic, geometric, or invariant (heights, ranges, "
+        "angular sizes, edge lengths: unmoved when the camera turns)",
+    )
     p.add_argument("--no-depth", choices=NO_DEPTH, help="blobs without valid depth: drop, or keep with a flag")
     p.add_argument("--condition", type=_names, help="only these conditions (comma-separated)")
     p.add_argument("--camera", type=_names, help="only these cameras (comma-separated)")

@@ -122,7 +122,7 @@ def _random_frame(seed, h, w, classes):
     st.integers(1, 5),
     st.sampled_from([math.inf, 2.0, 6.0]),
     st.sampled_from(["drop", "keep"]),
-    st.sampled_from(["full", "semantic", "geometric"]),
+    st.sampled_from(["full", "semantic", "geometric", "invariant"]),
     st.sampled_from([None, 3]),
 )
 def test_fast_equals_literal_on_random_label_maps(frame, min_area, dt, no_depth, features, kmax):
@@ -203,7 +203,12 @@ def test_feature_layouts_and_normalisation():
     labels = np.full((20, 40), R, np.uint8)
     labels[2:8, 10:20] = B
     depth = np.full(labels.shape, 10.0, np.float32)
-    for name, n in (("full", NUM_CLASSES + 8), ("semantic", NUM_CLASSES + 3), ("geometric", 8)):
+    for name, n in (
+        ("full", NUM_CLASSES + 8),
+        ("semantic", NUM_CLASSES + 3),
+        ("geometric", 8),
+        ("invariant", NUM_CLASSES + 6),
+    ):
         cfg = GraphConfig(min_blob_area=1, features=name, xyz_scale=10.0)
         g = build_graph(labels, depth, K, cfg)
         assert g.features.shape == (2, n) == (2, cfg.num_features)
@@ -215,6 +220,59 @@ def test_feature_layouts_and_normalisation():
     assert row["x"] == pytest.approx(10 / 40) and row["y"] == pytest.approx(2 / 20)
     assert row["w"] == pytest.approx(10 / 40) and row["h"] == pytest.approx(6 / 20)
     assert row["a"] == pytest.approx(9 * 5 / (40 * 20))
+
+
+def _invariant_reference(g, K, scale):
+    """The ``invariant`` columns of every node, one node and one edge at a time (the docstring's words)."""
+    fx, fy, cx, cy = K
+    rows = []
+    for i in range(g.num_nodes):
+        X, Y, Z = (0.0, 0.0, 0.0) if not np.isfinite(g.xyz[i, 2]) else map(float, g.xyz[i])
+        x, y, w, h = map(float, g.boxes[i])
+        lengths = []
+        for a, b in g.edges:
+            if i in (a, b) and np.isfinite(g.xyz[a, 2]) and np.isfinite(g.xyz[b, 2]):
+                lengths.append(float(np.linalg.norm(g.xyz[a].astype(np.float64) - g.xyz[b])) / scale)
+        rows.append(
+            [
+                Y / scale,
+                math.hypot(X, Z) / scale,
+                math.atan((x + w - 0.5 - cx) / fx) - math.atan((x - 0.5 - cx) / fx),
+                math.atan((y + h - 0.5 - cy) / fy) - math.atan((y - 0.5 - cy) / fy),
+                float(g.contour_areas[i]) / (w * h),
+                sum(lengths) / len(lengths) if lengths else 0.0,
+            ]
+        )
+    return np.array(rows).reshape(-1, 6)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_invariant_features_match_a_reference_and_do_not_move_with_the_bearing(seed):
+    labels, depth = _random_frame(seed, 30, 40, [R, B, C])
+    cfg = GraphConfig(min_blob_area=2, features="invariant", no_depth="keep", max_edge_distance=math.inf, kmax=None)
+    g = build_graph(labels, depth, K, cfg)
+    names = feature_names(cfg)
+    assert names[-7:] == ["Y", "R", "aw", "ah", "fill", "elen", "has_depth"] and len(names) == NUM_CLASSES + 7
+    got = g.features[:, NUM_CLASSES:-1]
+    np.testing.assert_allclose(got, _invariant_reference(g, K, cfg.xyz_scale), rtol=1e-5, atol=1e-6)
+    # A blob of one angular size at two bearings (straight ahead, and off to the side at the same range):
+    # the full features move, the invariant ones stay (but for the box's pixel rounding).
+    fx = 20.0
+    KK = (fx, fx, 49.5, 29.5)
+    rows = []
+    for bearing in (0.0, math.radians(35)):
+        lab = np.zeros((60, 100), np.uint8)
+        u0 = 49.5 + fx * math.tan(bearing - 0.1)
+        u1 = 49.5 + fx * math.tan(bearing + 0.1)
+        lab[20:40, round(u0 + 0.5) : round(u1 + 0.5)] = B
+        z = 10.0 * math.cos(bearing)  # 10 m of range: z-depth shrinks off-axis
+        g2 = build_graph(lab, np.full(lab.shape, z, np.float32), KK, GraphConfig(min_blob_area=1, features="invariant"))
+        full = build_graph(lab, np.full(lab.shape, z, np.float32), KK, GraphConfig(min_blob_area=1))
+        rows.append((dict(zip(feature_names(g2.config), g2.features[0], strict=True)), full.features[0]))
+    (a, fa), (b, fb) = rows
+    assert a["R"] == pytest.approx(b["R"], rel=0.02) and a["Y"] == pytest.approx(b["Y"], abs=0.02)
+    assert a["aw"] == pytest.approx(0.2, abs=0.03) and b["aw"] == pytest.approx(0.2, abs=0.03)
+    assert np.abs(fa - fb).max() > 0.3  # x, X, Z and w change
 
 
 @pytest.mark.parametrize(
