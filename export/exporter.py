@@ -139,13 +139,15 @@ def _run_torch(net: nn.Module, inputs: dict[str, np.ndarray]) -> np.ndarray:
     return net(*t)[0].numpy()
 
 
-def _real_graphs(ckpt: dict, graphs: Path, limit: int = 512) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def _real_graphs(
+    ckpt: dict, graphs: str | Path | list[str | Path], limit: int = 512
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Padded test graphs of the checkpoint's split (parity on real data), and the calibration data:
     validation queries against the training part."""
     from vpr.models.data import SplitConfig, feature_columns, pad, split
     from vpr.runtime.graph_dataset import GraphDataset
 
-    gd = GraphDataset.load(graphs)
+    gd = GraphDataset.load_many(graphs)
     parts = split(gd, SplitConfig.from_json(ckpt["split_config"]))
     columns, _ = feature_columns(gd.config, ckpt["train_config"]["features"])
     place_to_class = {p: c for c, p in enumerate(ckpt["class_to_place"])}
@@ -212,7 +214,10 @@ def write_metadata(src: Path, dst: Path, meta: dict) -> None:
 
 
 def export_model(
-    checkpoint: str | Path, out: str | Path, cfg: ExportConfig | None = None, graphs: str | Path | None = None
+    checkpoint: str | Path,
+    out: str | Path,
+    cfg: ExportConfig | None = None,
+    graphs: str | Path | list[str | Path] | None = None,
 ) -> ExportReport:
     """Export ``checkpoint`` to ``out`` (written only once every check passed); returns the report."""
     from vpr.models.evaluate import load_checkpoint
@@ -228,7 +233,7 @@ def export_model(
     kmax, in_ch = ckpt["kmax"], net.config.in_channels
     mid = model_id(net.state_dict()) + ("-int8" if cfg.int8 else "")
     wrapped = _Exported(net, cfg.log_probs).eval()
-    real, cal_sets = _real_graphs(ckpt, Path(graphs)) if graphs is not None else (None, None)
+    real, cal_sets = _real_graphs(ckpt, graphs) if graphs is not None else (None, None)
     calibration = _calibrate(net, cal_sets) if cal_sets is not None else None
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".vpr-export-") as tmp_dir:
         raw = Path(tmp_dir) / "raw.onnx"
@@ -352,8 +357,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--graphs",
         type=Path,
-        help="the graph dataset the checkpoint was trained on: adds a parity check on real test graphs and "
-        "calibrates the match score on the validation part",
+        nargs="+",
+        help="the graph dataset(s) the checkpoint was trained on, in vpr-train's order: adds a parity check on "
+        "real test graphs and calibrates the match score on the validation part",
     )
     p.add_argument("--int8", action="store_true", help="dynamic int8 quantisation (refused below cosine 0.99)")
     p.add_argument("--log-probs", action="store_true", help="also output the class log-probabilities")

@@ -60,6 +60,37 @@ class TrainConfig:
     patience: int = 15
     metric_weight: float = 1.0  # weight of the normalised-softmax term on the embedding
     metric_scale: float = 16.0
+    # Augmentation of training batches (off by default: the paper trains without):
+    node_drop: float = 0.0  # chance that each real node leaves the graph, with its edges (missed blobs)
+    scale_jitter: float = 0.0  # deviation of a log-normal factor on each node's metric columns (depth noise)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.node_drop < 1.0:
+            raise ValueError(f"node_drop is a probability below 1, got {self.node_drop}")
+        if not self.scale_jitter >= 0.0:
+            raise ValueError(f"scale_jitter is a deviation (>= 0), got {self.scale_jitter}")
+
+
+#: Feature columns in metres (divided by ``xyz_scale``): what a depth error scales.
+METRIC_COLUMNS = ("X", "Y", "Z", "R", "elen")
+
+
+def augment(
+    x: torch.Tensor, m: torch.Tensor, a: torch.Tensor, cfg: TrainConfig, metric: list[int], gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A training batch with nodes dropped (``node_drop``; each graph keeps at least one node) and the
+    metric columns ``metric`` of each node scaled by ``exp(N(0, scale_jitter))``."""
+    if cfg.node_drop > 0:
+        keep = (torch.rand(m.shape, generator=gen) >= cfg.node_drop).float() * m
+        empty = keep.sum(1) == 0
+        keep[empty] = m[empty]  # a graph that would lose every node keeps them all
+        m, x = keep, x * keep[..., None]
+        a = a * keep[:, :, None] * keep[:, None, :]
+    if cfg.scale_jitter > 0 and metric:
+        f = torch.exp(torch.randn((*m.shape, 1), generator=gen) * cfg.scale_jitter)
+        x = x.clone()
+        x[..., metric] = x[..., metric] * f
+    return x, m, a
 
 
 def _batches(data: PaddedSet, size: int, rng: np.random.Generator | None):
@@ -99,16 +130,23 @@ def predict(
 
 
 def train(
-    graphs: str | Path, out: str | Path, cfg: TrainConfig, split_cfg: SplitConfig | None = None, progress: bool = True
+    graphs: str | Path | list[str | Path],
+    out: str | Path,
+    cfg: TrainConfig,
+    split_cfg: SplitConfig | None = None,
+    progress: bool = True,
 ) -> Path:
-    """Train on a graph file; returns the checkpoint written to ``out/checkpoint.pt``."""
+    """Train on a graph file, or on several as separate worlds (``GraphDataset.concat``: places and
+    route positions kept apart); returns the checkpoint written to ``out/checkpoint.pt``."""
     out = Path(out)
     split_cfg = split_cfg or SplitConfig(seed=cfg.seed)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    gd = GraphDataset.load(graphs)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    gd = GraphDataset.load_many(graphs)
     parts = split(gd, split_cfg)
     columns, names = feature_columns(gd.config, cfg.features)
+    metric = [i for i, n in enumerate(names) if n in METRIC_COLUMNS]
     train_places = sorted({int(p) for p in gd.place[parts["train"]]})
     place_to_class = {p: c for c, p in enumerate(train_places)}
     sets = {k: pad(gd, v, cfg.kmax, columns, place_to_class) for k, v in parts.items()}
@@ -136,7 +174,7 @@ def train(
         for x, m, a, y in _batches(sets["train"], cfg.batch_size, rng):
             if len(y) < 2:  # BatchNorm needs two graphs' worth of statistics
                 continue
-            emb, logp = net(x, m, a)
+            emb, logp = net(*augment(x, m, a, cfg, metric, gen))
             loss = F.nll_loss(logp, y)
             if cfg.metric_weight > 0:
                 cos = emb @ F.normalize(proxies, dim=-1).T
@@ -257,7 +295,12 @@ def main(argv: list[str] | None = None) -> int:
         description="Train the graph place-recognition network "
         "on a graph dataset (vpr-graphs); writes OUT/checkpoint.pt, metrics.json, curves.png.",
     )
-    p.add_argument("graphs", type=Path, help="graph dataset (.npz) from vpr-graphs")
+    p.add_argument(
+        "graphs",
+        type=Path,
+        nargs="+",
+        help="graph dataset (.npz) from vpr-graphs; several files train on several worlds, their places kept apart",
+    )
     p.add_argument("--out", type=Path, required=True, help="run folder to write")
     p.add_argument("--pooling", choices=POOLINGS, default="gsap", help="global pooling of each unit")
     p.add_argument("--features", choices=FEATURE_SETS, default="full", help="node features (paper section 4.4)")
@@ -278,6 +321,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int, default=32, help="graphs per batch")
     p.add_argument(
         "--metric-weight", type=float, default=1.0, help="weight of the embedding's metric loss (0: NLL only)"
+    )
+    p.add_argument(
+        "--node-drop", type=float, default=0.0, help="augmentation: chance that each node leaves a training graph"
+    )
+    p.add_argument(
+        "--scale-jitter",
+        type=float,
+        default=0.0,
+        help="augmentation: deviation of a log-normal factor on each node's metric features (depth noise)",
     )
     p.add_argument("--setting", choices=SETTINGS, default="mixed", help="how train and test differ (section 4.3)")
     p.add_argument("--train-cameras", type=_names, default=("forward",), help="cross-view: training cameras")
@@ -302,6 +354,8 @@ def main(argv: list[str] | None = None) -> int:
             patience=args.patience,
             batch_size=args.batch_size,
             metric_weight=args.metric_weight,
+            node_drop=args.node_drop,
+            scale_jitter=args.scale_jitter,
         )
         split_cfg = SplitConfig(
             setting=args.setting,
@@ -311,7 +365,9 @@ def main(argv: list[str] | None = None) -> int:
             train_conditions=args.train_conditions,
             test_conditions=args.test_conditions,
         )
-        ckpt = train(args.graphs, args.out, cfg, split_cfg, progress=not args.quiet)
+        ckpt = train(
+            args.graphs if len(args.graphs) > 1 else args.graphs[0], args.out, cfg, split_cfg, progress=not args.quiet
+        )
     except (ValueError, FileNotFoundError) as exc:
         p.error(str(exc))
     m = torch.load(ckpt, weights_only=False)["metrics"]

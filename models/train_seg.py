@@ -827,16 +827,19 @@ def _batch(
 
 # ======================================================================== training
 def train_segmenter(
-    dataset: str | Path | Dataset,
+    dataset: str | Path | Dataset | Sequence[str | Path | Dataset],
     out: str | Path,
     config: SegTrainConfig | None = None,
     conditions: Collection[str] | None = None,
     cameras: Collection[str] | None = None,
     sequences: Collection[str] | None = None,
     progress: bool = True,
+    every: int = 1,
 ) -> Path:
     """Train a segmenter on the labelled frames of ``dataset`` (a folder any reader knows, or a
-    ``Dataset``), optionally narrowed by condition, camera and sequence; write ``out/checkpoint.pt``,
+    ``Dataset``; several are joined as worlds of their own, their sequences named ``w0/...``, ``w1/...``),
+    optionally narrowed by condition, camera and sequence and thinned to every ``every``-th frame of
+    each sequence and camera (frames are held in memory: 0.46 MB each at 320x240); write ``out/checkpoint.pt``,
     ``out/metrics.json`` and ``out/predictions.png``; return the checkpoint's path.
 
     Raises ``ValueError`` for a dataset without label images, frames whose size is not a multiple of 16
@@ -846,6 +849,8 @@ def train_segmenter(
     t0 = time.perf_counter()
     out = Path(out)
     ds = open_frames(dataset, conditions, cameras, sequences)
+    if every > 1:
+        ds = ds.every(every, stagger=True)
     require_labels(ds)
     w, h = ds.records[0].size or (None, None)
     if w is not None and h is not None:
@@ -1060,7 +1065,16 @@ def build_parser() -> argparse.ArgumentParser:
         "writes OUT/checkpoint.pt (best validation mIoU), metrics.json and predictions.png. Export it with "
         "vpr-export.",
     )
-    p.add_argument("dataset", type=Path, help="dataset folder with label images (any format the readers know)")
+    p.add_argument(
+        "dataset",
+        type=Path,
+        nargs="+",
+        help="dataset folder with label images (any format the readers know); several folders train on "
+        "several worlds (their sequences named w0/..., w1/...)",
+    )
+    p.add_argument(
+        "--every", type=int, default=1, help="train on every N-th frame of each sequence and camera (memory)"
+    )
     p.add_argument("--out", type=Path, required=True, help="run folder to write")
     p.add_argument("--preset", choices=tuple(SEG_PRESETS), default=d.preset, help="network size (small is shipped)")
     p.add_argument("--input", choices=tuple(INPUTS), default=d.input, help="rgb, or rgbd (RGB + depth channel)")
@@ -1141,14 +1155,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         if args.no_augment:
             cfg = replace(cfg, augment=NO_AUGMENT)
+        if args.every < 1:
+            raise ValueError(f"--every must be at least 1, got {args.every}")
         ckpt = train_segmenter(
-            args.dataset,
+            args.dataset if len(args.dataset) > 1 else args.dataset[0],
             args.out,
             cfg,
             conditions=_values(args.condition),
             cameras=_values(args.camera),
             sequences=_values(args.sequence),
             progress=not args.quiet,
+            every=args.every,
         )
     except (ValueError, FileNotFoundError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)

@@ -189,6 +189,15 @@ class GraphDataset:
         #: where the node labels came from: "frame" (label images) or "segmenter <id>" (files of older
         #: versions have no such field: label images)
         self.labels = str(arrays["labels"]) if "labels" in arrays else "frame"
+        #: which file (world) of a ``concat`` each graph came from; 0 for one file
+        self.world = arrays["world"] if "world" in arrays else np.zeros(len(self.place), np.int64)
+
+    @classmethod
+    def load_many(cls, paths: str | Path | list[str | Path] | tuple[str | Path, ...]) -> GraphDataset:
+        """One graph file, or several joined as separate worlds (``concat``)."""
+        if isinstance(paths, str | Path):
+            return cls.load(paths)
+        return cls.concat([cls.load(p) for p in paths])
 
     @classmethod
     def load(cls, path: str | Path) -> GraphDataset:
@@ -207,6 +216,42 @@ class GraphDataset:
         if version != FORMAT_VERSION:
             raise ValueError(f"{path}: unknown format_version {version}; this reader knows {FORMAT_VERSION}")
         return cls(arrays, path)
+
+    @classmethod
+    def concat(cls, parts: list[GraphDataset]) -> GraphDataset:
+        """The graphs of several files as one dataset, each file a world of its own: place ids and frame
+        indices (route positions) are shifted past the previous files' so that no two worlds share a
+        place or a position, and sequence names get the file's number (``w1/t00-dawn-spring``). The files
+        must agree on the graph config and on where their labels came from."""
+        if not parts:
+            raise ValueError("no graph files to join")
+        if len(parts) == 1:
+            return parts[0]
+        first = parts[0]
+        for gd in parts[1:]:
+            if gd.config != first.config:
+                raise ValueError(f"{gd.path} was built with other graph settings than {first.path}: {gd.config}")
+            if gd.labels != first.labels:
+                raise ValueError(f"{gd.path} has labels from {gd.labels!r}, {first.path} from {first.labels!r}")
+            if (gd.place < 0).any():
+                raise ValueError(f"{gd.path}: some graphs have no place id (-1); worlds are joined by place")
+        per_graph = ("image_size", "dropped", "camera", "condition", "frame_source")
+        per_node = ("features", "node_labels", "node_uv", "node_xyz", "node_boxes", "node_areas", "node_contour_areas")
+        a: dict[str, np.ndarray] = {k: first._a[k] for k in ("format", "format_version", "config", "feature_names")}
+        a |= {k: first._a[k] for k in ("classes", "source_format") if k in first._a}
+        a["labels"] = np.array(first.labels)
+        a["source"] = np.array(" + ".join(str(gd._a["source"]) for gd in parts))
+        for k in (*per_graph, *per_node, "edges"):
+            a[k] = np.concatenate([gd._a[k] for gd in parts])
+        place_off = np.cumsum([0] + [int(gd.place.max()) + 1 for gd in parts[:-1]])
+        pos_off = np.cumsum([0] + [int(gd.frame_index.max()) + 1 for gd in parts[:-1]])
+        a["place"] = np.concatenate([gd.place + o for gd, o in zip(parts, place_off, strict=True)])
+        a["frame_index"] = np.concatenate([gd.frame_index + o for gd, o in zip(parts, pos_off, strict=True)])
+        a["sequence"] = np.concatenate([np.char.add(f"w{w}/", gd.sequence.astype(str)) for w, gd in enumerate(parts)])
+        a["world"] = np.concatenate([np.full(len(gd), w, np.int64) for w, gd in enumerate(parts)])
+        for ptr, n in (("node_ptr", "num_nodes"), ("edge_ptr", "num_edges")):
+            a[ptr] = np.concatenate(([0], np.cumsum(np.concatenate([getattr(gd, n) for gd in parts])))).astype(np.int64)
+        return cls(a, first.path)
 
     def __len__(self) -> int:
         return len(self.place)

@@ -182,7 +182,8 @@ class SimConfig:
             if not (math.isfinite(lane) and lo <= lane <= hi):
                 raise ValueError(
                     f"lane {lane} m would leave the road: lanes are metres to the left of the own lane, "
-                    f"from {lo:g} to {hi:g} for a {w.road_width:g} m road driven {w.lane_offset:g} m right of its centre"
+                    f"from {lo:g} to {hi:g} for a {w.road_width:g} m road driven {w.lane_offset:g} m right of "
+                    "its centre"
                 )
         if self.num_places < 1:
             raise ValueError(f"num_places must be at least 1, got {self.num_places}")

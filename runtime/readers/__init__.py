@@ -19,12 +19,12 @@ records on indexing, so the rest of the project never sees a source's encoding::
 
 from __future__ import annotations
 
-from collections.abc import Collection
+from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
 
 from vpr.runtime.readers.airsim import AirsimDataset
-from vpr.runtime.readers.base import Dataset, FrameRecord
+from vpr.runtime.readers.base import Dataset, FrameRecord, JoinedDataset
 from vpr.runtime.readers.sim import SimDataset
 from vpr.runtime.readers.synthia import SynthiaDataset, find_sequences
 
@@ -66,14 +66,19 @@ def open_dataset(path: str | Path, **kw: Any) -> Dataset:
 
 
 def open_frames(
-    dataset: str | Path | Dataset,
+    dataset: str | Path | Dataset | Sequence[str | Path | Dataset],
     conditions: Collection[str] | None = None,
     cameras: Collection[str] | None = None,
     sequences: Collection[str] | None = None,
 ) -> Dataset:
-    """``dataset`` (a folder, or a ``Dataset`` already open) with the filters applied (``None`` keeps
-    all; ``Dataset.select``); ``ValueError`` if no frame is left."""
-    ds = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)
+    """``dataset`` (a folder, or a ``Dataset`` already open; several of them are joined as separate worlds,
+    ``JoinedDataset``) with the filters applied (``None`` keeps all; ``Dataset.select``); ``ValueError``
+    if no frame is left."""
+    if isinstance(dataset, list | tuple):
+        parts = [d if isinstance(d, Dataset) else open_dataset(d) for d in dataset]
+        ds: Dataset = parts[0] if len(parts) == 1 else JoinedDataset(parts)
+    else:
+        ds = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)
     if conditions is not None or cameras is not None or sequences is not None:
         ds = ds.select(conditions=conditions, cameras=cameras, sequences=sequences)
     if len(ds) == 0:
@@ -85,6 +90,7 @@ __all__ = [
     "AirsimDataset",
     "Dataset",
     "FrameRecord",
+    "JoinedDataset",
     "SimDataset",
     "SynthiaDataset",
     "detect_format",

@@ -16,7 +16,7 @@ import copy
 import math
 import operator
 from collections.abc import Collection, Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import ClassVar
 
@@ -157,14 +157,62 @@ class Dataset(abc.ABC):
         out._records = tuple(keep)
         return out
 
-    def every(self, step: int, offset: int = 0) -> Dataset:
+    def every(self, step: int, offset: int = 0, stagger: bool = False) -> Dataset:
         """A dataset of the same kind holding every ``step``-th frame from ``offset`` (to sample a long
-        traversal evenly)."""
+        traversal evenly). With ``stagger``, every sequence and camera is thinned on its own, each one
+        starting a frame later than the one before it (so that together they cover every position of
+        a route that all of them drive)."""
         if step < 1 or not 0 <= offset < step:
             raise ValueError(f"need step >= 1 and 0 <= offset < step, got step {step}, offset {offset}")
         out = copy.copy(self)
-        out._records = self._records[offset::step]
+        if not stagger:
+            out._records = self._records[offset::step]
+            return out
+        counts: dict[tuple[str, str], list[int]] = {}
+        keep = []
+        for r in self._records:
+            unit = counts.setdefault((r.meta.sequence, r.meta.camera), [len(counts), 0])
+            if (unit[1] - unit[0] - offset) % step == 0:
+                keep.append(r)
+            unit[1] += 1
+        out._records = tuple(keep)
         return out
+
+
+class JoinedDataset(Dataset):
+    """Several datasets read as one, each a world of its own (to train on many cities): sequence names
+    get the part's number (``w1/t00-dawn-spring``), place ids are shifted past the previous parts' so
+    that no two worlds share a place, and ``meta.extra["world"]`` says which part a frame came from."""
+
+    format_name = "joined"
+
+    def __init__(self, parts: Iterable[Dataset]) -> None:
+        self.parts = tuple(parts)
+        if not self.parts:
+            raise ValueError("no datasets to join")
+        records, self._offsets, offset = [], [], 0
+        for w, ds in enumerate(self.parts):
+            self._offsets.append(offset)
+            for r in ds.records:
+                place = r.meta.place + offset if r.meta.place >= 0 else -1
+                meta = replace(
+                    r.meta, sequence=f"w{w}/{r.meta.sequence}", place=place, extra={**r.meta.extra, "world": str(w)}
+                )
+                records.append(replace(r, meta=meta))
+            offset += max((r.meta.place for r in ds.records), default=-1) + 1
+        super().__init__(self.parts[0].root, records)
+
+    def load(self, record: FrameRecord) -> Frame:
+        w = int(record.meta.extra["world"])
+        m = record.meta
+        extra = {k: v for k, v in m.extra.items() if k != "world"}
+        own = replace(
+            m,
+            sequence=m.sequence.split("/", 1)[1],
+            place=m.place - self._offsets[w] if m.place >= 0 else -1,
+            extra=extra,
+        )
+        return replace(self.parts[w].load(replace(record, meta=own)), meta=m)
 
 
 def _distinct(values: Iterable[str]) -> tuple[str, ...]:

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from vpr.models.data import SplitConfig, split
-from vpr.models.train import TrainConfig, main, train
+from vpr.models.train import TrainConfig, augment, main, train
 from vpr.runtime.graph_dataset import GraphDataset
 
 FAST = TrainConfig(kmax=50, hidden=64, epochs=40, patience=10)
@@ -155,3 +155,37 @@ def test_open_set_trains_without_the_held_out_places(tiny_dense_graphs, tmp_path
     m = torch.load(ckpt, weights_only=False)["metrics"]
     assert np.isnan(m["test_accuracy"]) and m["test_graphs_with_unseen_place"] == len(parts["test"])
     assert 0.0 <= m["recall@1"] <= 1.0
+
+
+def test_augmentation_drops_nodes_with_their_edges_and_scales_metric_columns():
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(4, 10, 5) + 0.5
+    m = torch.ones(4, 10)
+    m[3, 2:] = 0  # a graph of two nodes
+    x = x * m[..., None]
+    a = (torch.rand(4, 10, 10) > 0.5).float()
+    a = torch.triu(a, 1)
+    a = (a + a.transpose(1, 2)) * m[:, :, None] * m[:, None, :]
+    cfg = TrainConfig(node_drop=0.3, scale_jitter=0.1)
+    x2, m2, a2 = augment(x, m, a, cfg, [1, 2], gen)
+    gone = (m == 1) & (m2 == 0)
+    assert 0.15 < gone.sum() / m.sum() < 0.45
+    assert (m2 <= m).all() and (m2.sum(1) >= 1).all()
+    assert not x2[gone].any() and not a2[gone].any() and not a2.transpose(1, 2)[gone].any()
+    kept = m2 == 1
+    torch.testing.assert_close(x2[kept][:, [0, 3, 4]], x[kept][:, [0, 3, 4]])  # other columns untouched
+    ratio = x2[kept][:, 1] / x[kept][:, 1]
+    torch.testing.assert_close(ratio, x2[kept][:, 2] / x[kept][:, 2])  # one factor per node
+    assert 0.03 < float(ratio.log().std()) < 0.2
+    same = augment(x, m, a, TrainConfig(), [1, 2], gen)
+    assert all(torch.equal(u, v) for u, v in zip(same, (x, m, a), strict=True))  # off by default
+    with pytest.raises(ValueError, match="node_drop"):
+        TrainConfig(node_drop=1.0)
+
+
+def test_training_on_two_worlds_keeps_their_places_apart(tiny_dense_graphs, tmp_path):
+    cfg = TrainConfig(kmax=50, hidden=32, epochs=2, patience=2, node_drop=0.1, scale_jitter=0.05)
+    c = torch.load(
+        train([tiny_dense_graphs, tiny_dense_graphs], tmp_path / "two", cfg, progress=False), weights_only=False
+    )
+    assert c["model_config"]["num_classes"] == 8 and c["class_to_place"] == list(range(8))

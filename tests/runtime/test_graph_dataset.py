@@ -66,3 +66,23 @@ def test_graphs_of_an_rgbd_only_dataset_come_from_the_segmenter(tiny_rgbd_world,
         want = build_graph(seg.segment(f.rgb, f.depth), f.depth, f.intrinsics, cfg)
         np.testing.assert_array_equal(gd[i].features, want.features)
         np.testing.assert_array_equal(gd[i].edges, want.edges)
+
+
+def test_several_files_join_as_separate_worlds(tiny_world, tmp_path):
+    a_path = build_graph_dataset(tiny_world, tmp_path / "a.npz", GraphConfig(kmax=20), workers=1, progress=False)
+    a = GraphDataset.load(a_path)
+    both = GraphDataset.load_many([a_path, a_path])
+    assert len(both) == 2 * len(a)
+    # The second copy is another world: its places and route positions follow the first's.
+    np.testing.assert_array_equal(both.place[: len(a)], a.place)
+    np.testing.assert_array_equal(both.place[len(a) :], a.place + a.place.max() + 1)
+    assert not set(both.frame_index[: len(a)]) & set(both.frame_index[len(a) :])
+    assert both.world.tolist() == [0] * len(a) + [1] * len(a)
+    assert str(both.sequence[0]).startswith("w0/") and str(both.sequence[-1]).startswith("w1/")
+    for i in (0, 5, len(a) - 1):
+        for name in ("labels", "xyz", "boxes", "edges", "features"):
+            np.testing.assert_array_equal(getattr(both[len(a) + i], name), getattr(a[i], name), err_msg=name)
+    assert GraphDataset.load_many([a_path]).path == a_path
+    other = build_graph_dataset(tiny_world, tmp_path / "b.npz", GraphConfig(kmax=10), workers=1, progress=False)
+    with pytest.raises(ValueError, match="other graph settings"):
+        GraphDataset.load_many([a_path, other])

@@ -49,7 +49,7 @@ def test_turned_cameras_and_another_lane_are_written_deterministically(tiny, tmp
         if name.startswith("t00-day-summer/forward/"):
             assert old[name] == digest, name
     by_key = {(r.meta.sequence, r.meta.camera, r.meta.index): r for r in ds.records}
-    for (seq, cam, idx), r in by_key.items():
+    for (seq, _cam, idx), r in by_key.items():
         fwd = by_key[(seq, "forward", idx)]
         assert r.meta.place == fwd.meta.place  # place labels do not depend on the camera
         np.testing.assert_allclose(r.pose_matrix()[:3, 3], fwd.pose_matrix()[:3, 3])
