@@ -1,0 +1,239 @@
+"""``vpr-recipe``: rebuild the shipped defaults from nothing: worlds, segmenter, graph model, calibration,
+demo database (``docs/default-model.md``).
+
+    vpr-recipe --work data/recipe --out runtime/data        # about 1.5 h on a 2-core machine
+
+Each step is a function that returns what it wrote and skips its work when that already exists (so an
+interrupted run resumes; ``--force`` redoes everything):
+
+1. ``make_worlds``: the training worlds (``Recipe.train_worlds``: ``small`` preset, seeds 201-204, with
+   label images, the forward and left cameras and two turned ones each), the calibration world and the
+   demo world.
+2. ``train_default_segmenter``: the segmenter on every ``seg_every``-th frame of the training worlds
+   (RGB-D input, its appearance augmentation), exported to ONNX.
+3. ``build_training_graphs``: one graph file per training world, of that segmenter's labels (the labels
+   the runtime gives the model on RGB-D-only frames).
+4. ``train_default_model``: the graph model on all of them (places kept apart per world), exported
+   with the real-graph parity check and the match-score calibration.
+5. ``calibrate_default``: the verified-match confidence (``vpr-calibrate``) on the calibration world.
+6. ``build_demo_db``: the demo database of the ``tiny`` world's ``day``/``forward`` frames, RGB-D only.
+
+The defaults of ``Recipe`` are what made the shipped files; the seeds used are kept out of every
+evaluation (``bench/generalisation.py`` refuses them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from vpr.models.train import TrainConfig
+from vpr.models.train_seg import SegTrainConfig
+from vpr.sim.config import SimConfig
+from vpr.sim.config import preset as sim_preset
+
+SEGMENTER, MODEL, DATABASE = "segmenter.onnx", "default.onnx", "places.npz"
+
+
+def _training_worlds() -> tuple[SimConfig, ...]:
+    # The turned cameras differ between worlds so that the model sees headings from -40 to 40 degrees.
+    cams = (("forward", "left", "yaw20", "yaw-40"), ("forward", "left", "yaw40", "yaw-20"))
+    return tuple(sim_preset("small", seed=s, cameras=cams[i % 2]) for i, s in enumerate((201, 202, 203, 204)))
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Everything that decides the shipped defaults (the defaults are what made the shipped files)."""
+
+    #: training worlds of the segmenter and the graph model: ``small``, seeds 201-204, label images
+    train_worlds: tuple[SimConfig, ...] = field(default_factory=_training_worlds)
+    #: the verified-match confidence is fitted here (a ``dawn``/``forward`` map, the rest as queries)
+    calibration_world: SimConfig = field(default_factory=lambda: sim_preset("small", seed=31))
+    calibration_map: str = "dawn"
+    #: the demo database: this world's ``demo_condition``/``forward`` frames, RGB-D only
+    demo_world: SimConfig = field(default_factory=lambda: sim_preset("tiny", seed=1, labels=False))
+    demo_condition: str = "day"
+    seg_every: int = 5  # the segmenter holds its frames in memory: every 5th of 25,600 is 2.4 GB
+    seg: SegTrainConfig = field(default_factory=lambda: SegTrainConfig(input="rgbd", epochs=5, threads=1))
+    features: str = "full"
+    train: TrainConfig = field(
+        default_factory=lambda: TrainConfig(epochs=10, patience=4, node_drop=0.1, scale_jitter=0.05)
+    )
+    workers: int | None = None  # processes for rendering and graphs (default: one per core)
+
+    def to_json(self) -> dict:
+        return json.loads(json.dumps(asdict(self)))
+
+
+def _done(path: Path, force: bool) -> bool:
+    return path.exists() and not force
+
+
+def make_worlds(recipe: Recipe, work: Path, force: bool = False, progress: bool = True) -> dict[str, list[Path]]:
+    """The training, calibration and demo worlds under ``work/worlds``."""
+    from vpr.sim.generate import generate_dataset
+
+    root = work / "worlds"
+    out: dict[str, list[Path]] = {"train": [], "calibration": [], "demo": []}
+    jobs = [("train", root / f"train{c.seed}", c) for c in recipe.train_worlds]
+    jobs.append(("calibration", root / f"calibration{recipe.calibration_world.seed}", recipe.calibration_world))
+    jobs.append(("demo", root / f"demo{recipe.demo_world.seed}", recipe.demo_world))
+    for kind, path, cfg in jobs:
+        if not _done(path / "manifest.csv", force):
+            generate_dataset(cfg, path, workers=recipe.workers, progress=progress)
+        out[kind].append(path)
+    return out
+
+
+def train_default_segmenter(
+    recipe: Recipe, worlds: list[Path], work: Path, force: bool = False, progress: bool = True
+) -> Path:
+    """The segmenter, trained on the training worlds and exported: ``work/segmenter.onnx``."""
+    from vpr.export.segmenter import export_segmenter
+    from vpr.models.train_seg import train_segmenter
+
+    onnx = work / SEGMENTER
+    if _done(onnx, force):
+        return onnx
+    ckpt = train_segmenter(
+        [str(w) for w in worlds], work / "seg", recipe.seg, every=recipe.seg_every, progress=progress
+    )
+    return export_segmenter(ckpt, onnx).path
+
+
+def build_training_graphs(
+    recipe: Recipe, worlds: list[Path], segmenter: Path, work: Path, force: bool = False, progress: bool = True
+) -> list[Path]:
+    """One graph file per training world, of the segmenter's labels: ``work/graphs/<world>.npz``."""
+    from vpr.runtime.graph import GraphConfig
+    from vpr.runtime.graph_dataset import build_graph_dataset
+
+    out = []
+    for w in worlds:
+        path = work / "graphs" / f"{w.name}.npz"
+        if not _done(path, force):
+            cfg = GraphConfig(features=recipe.features)
+            build_graph_dataset(w, path, cfg, workers=recipe.workers, segmenter=segmenter, progress=progress)
+        out.append(path)
+    return out
+
+
+def train_default_model(
+    recipe: Recipe, graphs: list[Path], work: Path, force: bool = False, progress: bool = True
+) -> Path:
+    """The graph model, trained on every training world and exported: ``work/default.onnx``."""
+    from vpr.export.exporter import export_model
+    from vpr.models.train import train
+
+    onnx = work / MODEL
+    if _done(onnx, force):
+        return onnx
+    cfg = replace(recipe.train, features=recipe.features)
+    ckpt = train([str(g) for g in graphs], work / "model", cfg, progress=progress)
+    return export_model(ckpt, onnx, graphs=[str(g) for g in graphs]).path
+
+
+def calibrate_default(
+    recipe: Recipe, model: Path, segmenter: Path, world: Path, work: Path, force: bool = False, progress: bool = True
+) -> Path:
+    """The model with its verified-match confidence fitted on the calibration world (RGB-D only):
+    ``work/default-calibrated.onnx``."""
+    from vpr.export.calibrate import calibrate
+
+    out = work / "default-calibrated.onnx"
+    if _done(out, force):
+        return out
+    return calibrate(
+        model, world, out=out, map_conditions=(recipe.calibration_map,), labels="segmenter", segmenter=segmenter,
+        progress=progress,
+    )  # fmt: skip
+
+
+def build_demo_db(
+    recipe: Recipe, model: Path, segmenter: Path, world: Path, work: Path, force: bool = False, progress: bool = True
+) -> Path:
+    """The demo database: the demo world's ``day``/``forward`` frames, RGB-D only: ``work/places.npz``."""
+    from vpr.runtime.db_cli import build_db
+
+    out = work / DATABASE
+    if _done(out, force):
+        return out
+    return build_db(
+        world,
+        out,
+        model=model,
+        conditions=[recipe.demo_condition],
+        cameras=["forward"],
+        segmenter=segmenter,
+        force=True,
+        progress=progress,
+    )
+
+
+def rebuild_defaults(
+    recipe: Recipe, work: Path, out: Path | None = None, force: bool = False, progress: bool = True
+) -> dict[str, Path]:
+    """Every step in order; copies the three shipped files into ``out`` when given. Writes
+    ``work/recipe.json`` (the recipe and each step's minutes) and returns the files."""
+    work.mkdir(parents=True, exist_ok=True)
+    minutes: dict[str, float] = {}
+
+    def step(name: str, fn: Callable[[], object]):
+        t0 = time.perf_counter()
+        print(f"vpr-recipe: {name} ...", file=sys.stderr, flush=True)
+        result = fn()
+        minutes[name] = round((time.perf_counter() - t0) / 60, 2)
+        print(f"vpr-recipe: {name} done in {minutes[name]:.1f} min", file=sys.stderr, flush=True)
+        return result
+
+    worlds = step("worlds", lambda: make_worlds(recipe, work, force, progress))
+    seg = step("segmenter", lambda: train_default_segmenter(recipe, worlds["train"], work, force, progress))
+    graphs = step("graphs", lambda: build_training_graphs(recipe, worlds["train"], seg, work, force, progress))
+    model = step("model", lambda: train_default_model(recipe, graphs, work, force, progress))
+    model = step(
+        "calibration", lambda: calibrate_default(recipe, model, seg, worlds["calibration"][0], work, force, progress)
+    )
+    db = step("demo database", lambda: build_demo_db(recipe, model, seg, worlds["demo"][0], work, force, progress))
+    files = {SEGMENTER: seg, MODEL: model, DATABASE: db}
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        for name, path in files.items():
+            shutil.copyfile(path, out / name)
+        files = {name: out / name for name in files}
+    (work / "recipe.json").write_text(
+        json.dumps(
+            {"recipe": recipe.to_json(), "minutes": minutes, "files": {k: str(v) for k, v in files.items()}}, indent=2
+        )
+        + "\n"
+    )
+    return files
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="vpr-recipe",
+        description="Rebuild the shipped segmenter, graph model and demo database from nothing (module docstring).",
+    )
+    p.add_argument("--work", type=Path, required=True, help="folder for the worlds, runs and files (resumable)")
+    p.add_argument("--out", type=Path, help="copy segmenter.onnx, default.onnx and places.npz here (e.g. runtime/data)")
+    p.add_argument("--force", action="store_true", help="redo every step, even those whose output exists")
+    p.add_argument(
+        "--workers", type=int, default=None, help="processes for rendering and graphs (default: one per core)"
+    )
+    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        files = rebuild_defaults(replace(Recipe(), workers=args.workers), args.work, args.out, args.force)
+    except (ValueError, FileNotFoundError) as exc:
+        p.error(str(exc))
+    print(json.dumps({k: str(v) for k, v in files.items()}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,50 @@
+"""``vpr-recipe`` rebuilds every shipped file from nothing: here with tiny worlds and a few epochs."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("embreex")
+pytest.importorskip("onnxscript")
+
+from vpr.export.recipe import Recipe, rebuild_defaults
+from vpr.models.train import TrainConfig
+from vpr.models.train_seg import SegTrainConfig
+from vpr.sim.config import preset
+
+
+def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
+    from vpr.runtime.embedder import Embedder
+    from vpr.runtime.placedb import PlaceDB
+    from vpr.runtime.segmenter import Segmenter
+
+    tiny = dict(conditions=("dawn", "night"))  # 4 places, 8 frames per traversal and camera
+    recipe = Recipe(
+        train_worlds=(
+            preset("tiny", seed=61, cameras=("forward", "yaw30"), **tiny),
+            preset("tiny", seed=62, cameras=("forward", "left"), **tiny),
+        ),
+        calibration_world=preset("tiny", seed=63, **tiny),
+        demo_world=preset("tiny", seed=64, labels=False, **tiny),
+        demo_condition="night",
+        seg_every=2,
+        seg=SegTrainConfig(input="rgbd", epochs=1, batch_size=4, val_frames=8, threads=1),
+        train=TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=2, patience=2, node_drop=0.1),
+        workers=1,
+    )
+    files = rebuild_defaults(recipe, tmp_path / "work", tmp_path / "out", progress=False)
+    assert sorted(p.name for p in files.values()) == ["default.onnx", "places.npz", "segmenter.onnx"]
+    seg = Segmenter(files["segmenter.onnx"])
+    emb = Embedder(files["default.onnx"])
+    assert emb.info.raw.get("verification")  # calibrated on the calibration world
+    db = PlaceDB.load(files["places.npz"], model_id=emb.model_id)
+    assert len(db) == recipe.demo_world.frames_per_traversal == 8  # the demo world's night/forward frames
+    assert seg.segment(np.zeros((240, 320, 3), np.uint8), np.ones((240, 320), np.float32)).shape == (240, 320)
+    log = json.loads((tmp_path / "work" / "recipe.json").read_text())
+    assert set(log["minutes"]) == {"worlds", "segmenter", "graphs", "model", "calibration", "demo database"}
+    assert [w["seed"] for w in log["recipe"]["train_worlds"]] == [61, 62]
+    # A second run finds every step's output and redoes nothing.
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "work").glob("*.onnx")}
+    rebuild_defaults(recipe, tmp_path / "work", progress=False)
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "work").glob("*.onnx")} == before
