@@ -13,9 +13,9 @@ in three modes: ``embedding`` (``Recognizer(verify=None)``), ``verified`` (the d
 segmenter and the model), and PR-curve PNGs of the three modes, one per world and label source.
 
 The model's confidence must have been calibrated (``vpr-calibrate``) on yet another world; the
-benchmark reads where from the model's metadata and prints it. The model and segmenter were trained on
-the ``paper`` world of seed 0 and the ``small`` world of seed 7 (``docs/default-model.md``): give other
-seeds.
+benchmark reads where from the model's metadata and prints it. The shipped model and segmenter were
+trained on the ``small`` worlds of seeds 201-204 (``docs/default-model.md``; those shipped before them on
+seeds 0 and 7) and calibrated on seed 31: give other seeds.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ QUERIES = {
 }
 MODES = ("embedding", "verified", "streams")
 LABELS = {"rgbd": "segmenter", "exact": "frame"}  # row name -> Recognizer label source
-TRAINING_SEEDS = {0, 7}  # the paper world of the graph model, the small world of the segmenter
+TRAINING_SEEDS = {0, 7, 31, 201, 202, 203, 204}  # training and calibration worlds (docs/default-model.md)
 COLUMNS = (
     ("R@1", "recall@1"),
     ("R@5", "recall@5"),
@@ -191,9 +191,9 @@ def main() -> int:
         f"Command: `python bench/verification.py {' '.join(str(w) for w in args.worlds)} --out {args.out}`, "
         f"{time.strftime('%Y-%m-%d')}, {platform.machine()}, {minutes:.1f} min.",
         "",
-        f"- Worlds: `small` preset, seeds {', '.join(map(str, seeds))} (the graph model was trained on the `paper` "
-        "world of seed 0, the segmenter on the `small` world of seed 7). Map: the `dawn`/`forward` traversal "
-        "(400 frames, 40 places); 400 queries per row.",
+        f"- Worlds: `small` preset, seeds {', '.join(map(str, seeds))} (the graph model and the segmenter were "
+        "trained on the `small` worlds of seeds 201-204 and calibrated on seed 31). Map: the `dawn`/`forward` "
+        "traversal (400 frames, 40 places); 400 queries per row.",
         f"- Model `{emb.model_id}`, segmenter `{seg.info.model_id}`; confidence calibrated on "
         + (f"`{fitted['dataset']}` ({fitted['frames']} query frames)" if fitted else "nothing (uncalibrated)")
         + ".",
