@@ -1,0 +1,52 @@
+"""bench/generalisation.py: the rows it queries, its recall and mIoU on a tiny revisits world, and its
+refusal of worlds that trained a model."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "generalisation.py"
+
+pytest.importorskip("embreex")
+
+
+@pytest.fixture(scope="module")
+def gen():
+    spec = importlib.util.spec_from_file_location("generalisation", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["generalisation"] = module
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop("generalisation", None)
+
+
+@pytest.fixture(scope="module")
+def revisits(tmp_path_factory) -> Path:
+    """The revisits layout (six traversals, turned cameras, the last in the next lane) on tiny's 4 places."""
+    from vpr.sim.config import PRESETS, preset
+    from vpr.sim.generate import generate_dataset
+
+    r = PRESETS["revisits"]
+    cfg = preset("tiny", seed=71, conditions=r.conditions, seasons=r.seasons, lanes=r.lanes, cameras=r.cameras)
+    return generate_dataset(cfg, tmp_path_factory.mktemp("rev") / "world", workers=2, progress=False)
+
+
+def test_every_row_is_measured_for_both_label_sources(gen, revisits, tiny_model, tiny_segmenter):
+    from vpr.runtime.readers import open_dataset
+
+    ds = open_dataset(revisits)
+    assert gen.traversal(ds, 5).endswith("-lane+3") and gen.traversal(ds, 0).startswith("t00-dawn")
+    system = gen.System("tiny", tiny_model, tiny_segmenter)
+    rows, mious = gen.run_world(ds, [system], progress=False)
+    assert {(r["labels"], r["row"]) for r in rows} == {(lab, row) for lab in gen.LABELS for row in gen.ROWS}
+    assert all(0.0 <= r["recall@1"] <= r["recall@5"] <= 1.0 for r in rows)
+    assert {m["row"] for m in mious} == {"map", *gen.ROWS} and all(0.0 < m["miou"] <= 1.0 for m in mious)
+    summary = gen.summarise(rows, "recall@1")
+    assert summary[("tiny", "exact", "night")][1] <= summary[("tiny", "exact", "night")][0]
+    with pytest.raises(SystemExit, match="no traversal t07"):
+        gen.traversal(ds, 7)
+    assert 201 in gen.training_seeds() and 31 in gen.training_seeds()
