@@ -1,27 +1,13 @@
-"""bench/generalisation.py: the rows it queries, its recall and mIoU on a tiny revisits world, and its
-refusal of worlds that trained a model."""
+"""bench/generalisation.py: the rows it queries, its recall and mIoU on a tiny revisits world, and the
+seeds it refuses as evaluation worlds."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "generalisation.py"
-
 pytest.importorskip("embreex")
-
-
-@pytest.fixture(scope="module")
-def gen():
-    spec = importlib.util.spec_from_file_location("generalisation", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["generalisation"] = module
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop("generalisation", None)
 
 
 @pytest.fixture(scope="module")

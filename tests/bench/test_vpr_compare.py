@@ -3,25 +3,10 @@ JSON and one PR-curve PNG per setting, then reuses its trained baselines."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "vpr_compare.py"
-
-
-@pytest.fixture(scope="module")
-def compare():
-    spec = importlib.util.spec_from_file_location("vpr_compare", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["vpr_compare"] = module
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop("vpr_compare", None)
 
 
 def test_the_position_split_keeps_training_frames_out_of_the_database_and_queries(compare, tiny_world):
