@@ -40,7 +40,7 @@ from vpr.runtime import default_model_path, default_segmenter_path
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.graph import build_graph
 from vpr.runtime.metrics import recall_at_k
-from vpr.runtime.readers import Dataset, open_dataset
+from vpr.runtime.readers import Dataset, SimDataset, open_dataset
 from vpr.runtime.segmenter import Segmenter
 
 #: row -> (traversal index, camera); the map is traversal 0, forward
@@ -94,14 +94,21 @@ def traversal(ds: Dataset, index: int) -> str:
     return names[0]
 
 
-def world_seed(ds: Dataset) -> int:
-    return int(json.loads((Path(ds.root) / "dataset.json").read_text())["seed"])
-
-
-def run_world(ds: Dataset, systems: list[System], progress: bool) -> tuple[list[dict], list[dict]]:
-    """Recall rows and mIoU rows of one world."""
+def open_systems(systems: list[System]) -> tuple[dict[str, Embedder], dict[Path, Segmenter]]:
+    """Each system's graph model by name and each distinct segmenter by path, one thread each."""
     embedders = {s.name: Embedder(s.model, threads=1) for s in systems}
     segmenters = {p: Segmenter(p, threads=1) for p in {s.segmenter for s in systems}}
+    return embedders, segmenters
+
+
+def run_world(
+    ds: SimDataset,
+    systems: list[System],
+    embedders: dict[str, Embedder],
+    segmenters: dict[Path, Segmenter],
+    progress: bool,
+) -> tuple[list[dict], list[dict]]:
+    """Recall rows and mIoU rows of one world (models from ``open_systems``)."""
     sets = {"map": MAP, **ROWS}
     # (set, system, labels) -> embeddings; places per set
     emb: dict[tuple[str, str, str], np.ndarray] = {}
@@ -137,7 +144,7 @@ def run_world(ds: Dataset, systems: list[System], progress: bool) -> tuple[list[
             db = emb[("map", s.name, lname)]
             for name in ROWS:
                 r = recall_at_k(emb[(name, s.name, lname)], places[name], db, places["map"], ks=(1, 5))
-                rows.append({"world": Path(ds.root).name, "seed": world_seed(ds), "system": s.name,
+                rows.append({"world": Path(ds.root).name, "seed": ds.info["seed"], "system": s.name,
                              "labels": lname, "row": name, **r})  # fmt: skip
     mious = [
         {
@@ -258,14 +265,18 @@ def main() -> int:
     args.train_seeds = args.train_seeds or training_seeds()
     systems = args.system or [System("shipped", default_model_path(), default_segmenter_path())]
     worlds = [open_dataset(w) for w in args.worlds]
-    seeds = [world_seed(w) for w in worlds]
+    not_ours = [str(w.root) for w in worlds if not isinstance(w, SimDataset)]
+    if not_ours:
+        raise SystemExit(f"not vpr-sim worlds: {', '.join(not_ours)} (make them with vpr-sim --preset revisits)")
+    seeds = [w.info["seed"] for w in worlds]
     if set(seeds) & set(args.train_seeds):
         raise SystemExit(f"worlds of seeds {sorted(set(seeds) & set(args.train_seeds))} trained a model: use others")
     t0 = time.time()
     rows: list[dict] = []
     mious: list[dict] = []
+    embedders, segmenters = open_systems(systems)
     for ds in worlds:
-        r, m = run_world(ds, systems, args.progress)
+        r, m = run_world(ds, systems, embedders, segmenters, args.progress)
         rows += r
         mious += m
         for x in r:
@@ -274,9 +285,9 @@ def main() -> int:
     timing = speed(worlds[0], systems, args.repeat)
     map0 = worlds[0].select(sequences={traversal(worlds[0], MAP[0])}, cameras={MAP[1]})
     places = {r.meta.place for r in map0.records}
-    presets = sorted({json.loads((Path(w.root) / "dataset.json").read_text())["preset"] for w in worlds})
+    presets = sorted({w.info["preset"] for w in worlds})
     png = plot(rows, systems, 1 / len(places), args.out.with_suffix(".png"))
-    ids = {s.name: (Embedder(s.model).model_id, Segmenter(s.segmenter).info.model_id) for s in systems}
+    ids = {s.name: (embedders[s.name].model_id, segmenters[s.segmenter].info.model_id) for s in systems}
     command = " ".join(
         ["python bench/generalisation.py", *map(str, args.worlds)]
         + [f"--system {s.name}={s.model},{s.segmenter}" for s in systems]

@@ -33,7 +33,7 @@ from vpr.runtime.db_cli import evaluate_recognizer
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.metrics import PRCurve
 from vpr.runtime.placedb import PlaceDB
-from vpr.runtime.readers import Dataset, open_dataset
+from vpr.runtime.readers import Dataset, SimDataset, open_dataset
 from vpr.runtime.recognizer import STAGES, Recognizer
 from vpr.runtime.segmenter import Segmenter
 
@@ -63,8 +63,8 @@ COLUMNS = (
 
 
 def world_seed(ds: Dataset) -> int | None:
-    info = json.loads((Path(ds.root) / "dataset.json").read_text())
-    return info.get("config", {}).get("seed")
+    """The seed of a vpr-sim world (its ``dataset.json``, read by the reader), None for other formats."""
+    return ds.info.get("seed") if isinstance(ds, SimDataset) else None
 
 
 def run_world(ds: Dataset, emb: Embedder, seg: Segmenter, progress: bool) -> tuple[list[dict], dict]:

@@ -150,9 +150,14 @@ def calibrate_default(
     if _done(out, force):
         return out
     return calibrate(
-        model, world, out=out, map_conditions=(recipe.calibration_map,), labels="segmenter", segmenter=segmenter,
+        model,
+        world,
+        out=out,
+        map_conditions=(recipe.calibration_map,),
+        labels="segmenter",
+        segmenter=segmenter,
         progress=progress,
-    )  # fmt: skip
+    )
 
 
 def build_demo_db(

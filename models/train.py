@@ -365,9 +365,7 @@ def main(argv: list[str] | None = None) -> int:
             train_conditions=args.train_conditions,
             test_conditions=args.test_conditions,
         )
-        ckpt = train(
-            args.graphs if len(args.graphs) > 1 else args.graphs[0], args.out, cfg, split_cfg, progress=not args.quiet
-        )
+        ckpt = train(args.graphs, args.out, cfg, split_cfg, progress=not args.quiet)
     except (ValueError, FileNotFoundError) as exc:
         p.error(str(exc))
     m = torch.load(ckpt, weights_only=False)["metrics"]

@@ -1158,7 +1158,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.every < 1:
             raise ValueError(f"--every must be at least 1, got {args.every}")
         ckpt = train_segmenter(
-            args.dataset if len(args.dataset) > 1 else args.dataset[0],
+            args.dataset,
             args.out,
             cfg,
             conditions=_values(args.condition),

@@ -21,6 +21,7 @@ from tqdm import tqdm
 from vpr.runtime.classes import class_table_json
 from vpr.runtime.graph import GraphConfig, SceneGraph, build_graph, feature_names
 from vpr.runtime.readers import Dataset, open_dataset
+from vpr.runtime.readers.base import world_offsets, world_prefix
 from vpr.runtime.segmenter import Segmenter
 
 FORMAT_NAME = "graphvpr-graphs"
@@ -228,7 +229,7 @@ class GraphDataset:
         if len(parts) == 1:
             return parts[0]
         first = parts[0]
-        for gd in parts[1:]:
+        for gd in parts:
             if gd.config != first.config:
                 raise ValueError(f"{gd.path} was built with other graph settings than {first.path}: {gd.config}")
             if gd.labels != first.labels:
@@ -243,11 +244,13 @@ class GraphDataset:
         a["source"] = np.array(" + ".join(str(gd._a["source"]) for gd in parts))
         for k in (*per_graph, *per_node, "edges"):
             a[k] = np.concatenate([gd._a[k] for gd in parts])
-        place_off = np.cumsum([0] + [int(gd.place.max()) + 1 for gd in parts[:-1]])
-        pos_off = np.cumsum([0] + [int(gd.frame_index.max()) + 1 for gd in parts[:-1]])
+        place_off = world_offsets([int(gd.place.max(initial=-1)) for gd in parts])
+        pos_off = world_offsets([int(gd.frame_index.max(initial=-1)) for gd in parts])
         a["place"] = np.concatenate([gd.place + o for gd, o in zip(parts, place_off, strict=True)])
         a["frame_index"] = np.concatenate([gd.frame_index + o for gd, o in zip(parts, pos_off, strict=True)])
-        a["sequence"] = np.concatenate([np.char.add(f"w{w}/", gd.sequence.astype(str)) for w, gd in enumerate(parts)])
+        a["sequence"] = np.concatenate(
+            [np.char.add(world_prefix(w), gd.sequence.astype(str)) for w, gd in enumerate(parts)]
+        )
         a["world"] = np.concatenate([np.full(len(gd), w, np.int64) for w, gd in enumerate(parts)])
         for ptr, n in (("node_ptr", "num_nodes"), ("edge_ptr", "num_edges")):
             a[ptr] = np.concatenate(([0], np.cumsum(np.concatenate([getattr(gd, n) for gd in parts])))).astype(np.int64)

@@ -179,6 +179,20 @@ class Dataset(abc.ABC):
         return out
 
 
+def world_prefix(world: int) -> str:
+    """What a world's sequence names start with when several worlds are joined as one: ``"w1/"``."""
+    return f"w{world}/"
+
+
+def world_offsets(largest: Sequence[int]) -> list[int]:
+    """Where each joined world's ids (places, route positions) start: past the largest id of every
+    world before it (``largest[k]``; -1 for a world with none), so that no two worlds share an id."""
+    starts = [0]
+    for m in largest[:-1]:
+        starts.append(starts[-1] + m + 1)
+    return starts
+
+
 class JoinedDataset(Dataset):
     """Several datasets read as one, each a world of its own (to train on many cities): sequence names
     get the part's number (``w1/t00-dawn-spring``), place ids are shifted past the previous parts' so
@@ -190,16 +204,18 @@ class JoinedDataset(Dataset):
         self.parts = tuple(parts)
         if not self.parts:
             raise ValueError("no datasets to join")
-        records, self._offsets, offset = [], [], 0
-        for w, ds in enumerate(self.parts):
-            self._offsets.append(offset)
+        self._offsets = world_offsets([max((r.meta.place for r in ds.records), default=-1) for ds in self.parts])
+        records = []
+        for w, (ds, offset) in enumerate(zip(self.parts, self._offsets, strict=True)):
             for r in ds.records:
                 place = r.meta.place + offset if r.meta.place >= 0 else -1
                 meta = replace(
-                    r.meta, sequence=f"w{w}/{r.meta.sequence}", place=place, extra={**r.meta.extra, "world": str(w)}
+                    r.meta,
+                    sequence=world_prefix(w) + r.meta.sequence,
+                    place=place,
+                    extra={**r.meta.extra, "world": str(w)},
                 )
                 records.append(replace(r, meta=meta))
-            offset += max((r.meta.place for r in ds.records), default=-1) + 1
         super().__init__(self.parts[0].root, records)
 
     def load(self, record: FrameRecord) -> Frame:
@@ -208,7 +224,7 @@ class JoinedDataset(Dataset):
         extra = {k: v for k, v in m.extra.items() if k != "world"}
         own = replace(
             m,
-            sequence=m.sequence.split("/", 1)[1],
+            sequence=m.sequence.removeprefix(world_prefix(w)),
             place=m.place - self._offsets[w] if m.place >= 0 else -1,
             extra=extra,
         )

@@ -27,7 +27,7 @@ def test_every_row_is_measured_for_both_label_sources(gen, revisits, tiny_model,
     ds = open_dataset(revisits)
     assert gen.traversal(ds, 5).endswith("-lane+3") and gen.traversal(ds, 0).startswith("t00-dawn")
     system = gen.System("tiny", tiny_model, tiny_segmenter)
-    rows, mious = gen.run_world(ds, [system], progress=False)
+    rows, mious = gen.run_world(ds, [system], *gen.open_systems([system]), progress=False)
     assert {(r["labels"], r["row"]) for r in rows} == {(lab, row) for lab in gen.LABELS for row in gen.ROWS}
     assert all(0.0 <= r["recall@1"] <= r["recall@5"] <= 1.0 for r in rows)
     assert {m["row"] for m in mious} == {"map", *gen.ROWS} and all(0.0 < m["miou"] <= 1.0 for m in mious)
