@@ -67,9 +67,29 @@ def world_seed(ds: Dataset) -> int | None:
     return ds.info.get("seed") if isinstance(ds, SimDataset) else None
 
 
-def run_world(ds: Dataset, emb: Embedder, seg: Segmenter, progress: bool) -> tuple[list[dict], dict]:
-    """Every (labels, query, mode) row of one world, and the PR curves by (labels, query, mode)."""
-    rows, curves = [], {}
+def cost_pass(emb: Embedder, seg: Segmenter, db: PlaceDB, source: str, frames: dict[str, list]) -> list[dict]:
+    """The time per stage (ms) of each mode on the same frames, the modes one after the other on each frame
+    (so that all three see the same moments of a shared, noisy machine): one row per (frame, mode), with the
+    frame's query set."""
+    recs = {
+        mode: Recognizer(emb, db, k=10, segmenter=seg, labels=source, verify=None if mode == "embedding" else "model")
+        for mode in MODES
+    }
+    out = []
+    for qname, part in frames.items():
+        for frame in part:
+            for mode, rec in recs.items():
+                r = rec.recognize(frame, stream=qname if mode == "streams" else None)
+                out.append({"set": qname, "mode": mode, **r.timings_ms})
+    return out
+
+
+def run_world(
+    ds: Dataset, emb: Embedder, seg: Segmenter, progress: bool
+) -> tuple[list[dict], dict, dict[str, list[dict]]]:
+    """Every (labels, query, mode) row of one world, the PR curves by (labels, query, mode) and the cost
+    pass's timings by labels (``cost_pass`` on every second query frame)."""
+    rows, curves, costs = [], {}, {}
     for lname, source in LABELS.items():
         db = PlaceDB(emb.dim, emb.model_id)
         enrol = Recognizer(emb, db, segmenter=seg, labels=source)
@@ -87,7 +107,9 @@ def run_world(ds: Dataset, emb: Embedder, seg: Segmenter, progress: bool) -> tup
                 head = f"{Path(ds.root).name} {lname:5s} {qname:5s} {mode:9s}"
                 r1, p100, ms = m["recall@1"], m["recall@100%precision"], m["verify_ms_median"]
                 print(f"{head} R@1 {r1:.3f} R@100%P {p100:.3f} verify {ms:.2f} ms", flush=True)
-    return rows, curves
+        every_second = {q: list(ds.select(conditions={c}, cameras={cam}))[::2] for q, (c, cam) in QUERIES.items()}
+        costs[lname] = cost_pass(emb, seg, db, source, every_second)
+    return rows, curves, costs
 
 
 def plot(curves: dict[tuple[str, str, str], PRCurve], title: str, out: Path) -> Path:
@@ -144,16 +166,25 @@ def table(rows: list[dict], keys: tuple[str, ...]) -> list[str]:
     return lines
 
 
-def cost_table(rows: list[dict]) -> list[str]:
-    lines = ["| labels | mode | " + " | ".join(STAGES) + " | total | vs embedding |", "|" + "---|" * (len(STAGES) + 4)]
+COST_GROUPS = {"night, day, fog": ("night", "day", "fog"), "left": ("left",)}  # the targets' sets; the stretch
+
+
+def cost_table(costs: dict[str, list[dict]]) -> list[str]:
+    """Medians per stage over the cost pass's frames (all worlds), by labels, query sets (``COST_GROUPS``)
+    and mode."""
+    head = "| labels | queries | mode | " + " | ".join(STAGES) + " | total | vs embedding |"
+    lines = [head, "|" + "---|" * (len(STAGES) + 5)]
     for lname in LABELS:
-        base = None
-        for mode in MODES:
-            sel = [r for r in rows if r["labels"] == lname and r["mode"] == mode]
-            med = {s: float(np.median([r[f"{s}_ms_median"] for r in sel])) for s in (*STAGES, "total")}
-            base = base or med["total"]
-            cells = " | ".join(f"{med[s]:.2f}" for s in STAGES)
-            lines.append(f"| {lname} | {mode} | {cells} | {med['total']:.2f} | {med['total'] / base:.2f}x |")
+        for gname, sets in COST_GROUPS.items():
+            base = None
+            for mode in MODES:
+                sel = [r for r in costs[lname] if r["mode"] == mode and r["set"] in sets]
+                med = {s: float(np.median([r[s] for r in sel])) for s in (*STAGES, "total")}
+                base = base or med["total"]
+                cells = " | ".join(f"{med[s]:.2f}" for s in STAGES)
+                lines.append(
+                    f"| {lname} | {gname} | {mode} | {cells} | {med['total']:.2f} | {med['total'] / base:.2f}x |"
+                )
     return lines
 
 
@@ -175,10 +206,13 @@ def main() -> int:
         raise SystemExit(f"worlds of seeds {sorted(TRAINING_SEEDS & set(seeds))} trained a shipped model: use others")
     t0 = time.time()
     rows: list[dict] = []
+    costs: dict[str, list[dict]] = {lname: [] for lname in LABELS}
     pngs = []
     for ds in worlds:
-        wrows, curves = run_world(ds, emb, seg, args.progress)
+        wrows, curves, wcosts = run_world(ds, emb, seg, args.progress)
         rows += wrows
+        for lname, c in wcosts.items():
+            costs[lname] += c
         for lname in LABELS:
             png = args.out.with_name(f"verification-{Path(ds.root).name}-{lname}.png")
             title = f"{Path(ds.root).name}: {'RGB-D only (segmenter labels)' if lname == 'rgbd' else 'exact labels'}"
@@ -212,9 +246,14 @@ def main() -> int:
         "",
         *table(mean_rows(rows, "exact"), ("set", "mode")),
         "",
-        "## Cost per query by stage (ms, medians over the rows; one thread each)",
+        "## Cost per query by stage (ms; one thread each)",
         "",
-        *cost_table(rows),
+        "Every second query frame of every set and world, each sent through the three modes one after the "
+        "other (so that they share the machine's moments); medians over those frames, for the targets' query "
+        "sets and for the `left` camera apart (whose answers are unsure, so that 20 candidates are verified "
+        "instead of 10). The accuracy rows above keep their own `*_ms_median` in the JSON.",
+        "",
+        *cost_table(costs),
         "",
         "## Every row",
         "",

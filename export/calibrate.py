@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vpr.export.exporter import write_metadata
-from vpr.runtime.confidence import FRAME_FEATURES, RIVAL_M, STREAM_FEATURES, ConfidenceModel
+from vpr.runtime.confidence import BORDER_FEATURES, FRAME_FEATURES, RIVAL_M, STREAM_FEATURES, ConfidenceModel
 from vpr.runtime.db_cli import open_segmenter
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.metrics import fit_logistic
@@ -85,8 +85,9 @@ def calibrate(
     seg = open_segmenter(map_ds, labels, segmenter, class_map)
     cfg = verify or VerifyConfig()
     db = PlaceDB(embedder.dim, embedder.model_id)
-    rec = Recognizer(embedder, db, segmenter=seg, labels=labels, verify=cfg)
-    rec.confidence_model = None  # features only: the fit below makes the model
+    # features only (the model's own calibration, of this runtime's features or not, is not read): the fit
+    # below makes the confidence model
+    rec = Recognizer(embedder, db, segmenter=seg, labels=labels, verify=cfg, confidence=None)
     for frame in tqdm(map_ds, desc="map", unit="frame", disable=not progress):
         if frame.meta.place >= 0:
             rec.enrol(frame, frame.meta.place)
@@ -107,9 +108,8 @@ def calibrate(
                     located = bool(np.linalg.norm(r.pose[:3, 3] - frame.pose[:3, 3]) <= RIVAL_M)
                 else:
                     located = right
-                margin = r.confidence_features["place_margin_m"]
                 rows.append({"x": r.stream_features if streams else r.confidence_features, "located": located,
-                             "right": right, "margin": margin})  # fmt: skip
+                             "right": right, "border": r.confidence_features})  # fmt: skip
         return rows
 
     # 1. the location and border factors, from every query on its own
@@ -118,10 +118,10 @@ def calibrate(
         raise ValueError(f"only {len(rows)} labelled query frames: too few to calibrate on")
     x = np.array([[row["x"][f] for f in FRAME_FEATURES] for row in rows])
     frame = fit_logistic(x, [row["located"] for row in rows], L2)
-    on_pose = [row for row in rows if row["margin"] is not None and row["located"]]
+    on_pose = [row for row in rows if row["border"]["margin_sigmas"] is not None and row["located"]]
     border = None
     if len({row["right"] for row in on_pose}) == 2:  # some labels right and some wrong: something to fit
-        xb = np.array([[1.0, row["margin"]] for row in on_pose])
+        xb = np.array([[row["border"][f] for f in BORDER_FEATURES] for row in on_pose])
         border = tuple(float(w) for w in fit_logistic(xb, [row["right"] for row in on_pose], L2))
     rec.confidence_model = ConfidenceModel(frame=tuple(float(w) for w in frame), border=border, rival_m=RIVAL_M)
     # 2. the stream location factor, from the queries sent as streams with that frame confidence (which the

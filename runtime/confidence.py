@@ -11,10 +11,16 @@ The confidence that the recognised ``place`` is right is the product of two cali
   places that both explain the query make it ambiguous, the ratio test of local-feature matching applied
   to places;
 - **border**: where the place comes from the pose, that it is the right side of a place border, a
-  logistic model of ``place_margin_m``: the distance from the estimated position to the nearest map
-  entry of another place minus that to the nearest entry of the recognised place, clipped to
-  ``[0, MARGIN_CLIP_M]``. A robot 20 cm from a border is in the right spot either way, but a 0.3 m pose
-  error decides which label it gets. Where the place is the best match's (no pose), this factor is 1.
+  logistic model of ``margin_sigmas`` without a bias: ``place_margin_m``, the distance from the estimated
+  position to the nearest map entry of another place minus that to the nearest entry of the recognised
+  place (clipped to ``MARGIN_CLIP_M``), in units of the position's standard error
+  (``recognizer.fuse_position``: how much the fused map views disagree, and how well they fit), clipped
+  to ``MARGIN_SIGMAS_CLIP``. On a border (margin 0) the label is a coin toss, 0.5 by construction; the
+  fit finds how fast it becomes sure. A robot 20 cm from a border is in the right spot either way, but a
+  0.3 m pose error decides which label it gets; a position that several views agree on to 5 cm does not
+  cross the border. Without a bias the one weight is well determined by the few labels a calibration
+  world gets wrong at its borders (a dozen in 2,800 queries). Where the place is the best match's (no
+  pose), this factor is 1.
 
 **Streams.** A robot sends consecutive frames. A stream remembers its last ``history`` answers (position,
 place, location confidence); an estimate *agrees* with an earlier answer when their world positions are
@@ -48,8 +54,9 @@ import numpy as np
 
 FRAME_FEATURES = ("bias", "similarity", "support", "log_inliers", "verified", "rival")
 STREAM_FEATURES = ("bias", "frame_logit", "agreeing", "agreeing_logit", "disagreeing_logit")
-BORDER_FEATURES = ("bias", "place_margin_m")
+BORDER_FEATURES = ("margin_sigmas",)
 MARGIN_CLIP_M = 2.0  # well beyond the pose error of a verified match (median ~0.3 m)
+MARGIN_SIGMAS_CLIP = 10.0
 RIVAL_M = 5.0  # a candidate whose estimate is further than this from the best one's is "elsewhere"
 _LOGIT_CLIP = 12.0
 
@@ -96,11 +103,12 @@ class ConfidenceModel:
         """The same from ``STREAM_FEATURES`` (None without stream weights)."""
         return None if self.stream is None else self._p(self.stream, STREAM_FEATURES, x)
 
-    def border_probability(self, margin_m: float | None) -> float:
-        """P(the place label is right | the location is): 1 where the place is not from a pose (None)."""
-        if margin_m is None or self.border is None:
+    def border_probability(self, margin_sigmas: float | None) -> float:
+        """P(the place label is right | the location is) from ``BORDER_FEATURES``: 1 where the place is not
+        from a pose (None)."""
+        if margin_sigmas is None or self.border is None:
             return 1.0
-        return self._p(self.border, BORDER_FEATURES, {"bias": 1.0, "place_margin_m": margin_m})
+        return self._p(self.border, BORDER_FEATURES, {"margin_sigmas": margin_sigmas})
 
     def to_json(self) -> dict:
         return {

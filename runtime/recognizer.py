@@ -41,7 +41,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from vpr.runtime.confidence import MARGIN_CLIP_M, RIVAL_M, ConfidenceModel, Streams, logit
+from vpr.runtime.confidence import MARGIN_CLIP_M, MARGIN_SIGMAS_CLIP, RIVAL_M, ConfidenceModel, Streams, logit
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.frame import LABEL_SOURCES, Frame
 from vpr.runtime.graph import SceneGraph, build_graph
@@ -75,10 +75,13 @@ class Recognition:
     pose: np.ndarray | None = None  # (4, 4) query camera-to-world, where the best match has a pose
     place: int = -1  # the recognised place
     place_from: str = "match"  # "pose" or "match"
+    pose_views: int = 0  # verified map views whose estimates of the position were fused into ``pose``
+    pose_sigma_m: float | None = None  # the standard error of ``pose``'s position (``fuse_position``)
     confidence: float | None = None  # P(place is right): the stream's where a stream was named
     frame_confidence: float | None = None  # the same from this frame alone
     stream: dict | None = None  # {"name", "agreeing"} where a stream was named
-    # ``confidence.FRAME_FEATURES`` and ``place_margin_m`` (None where the place is not from a pose)
+    # ``confidence.FRAME_FEATURES``, ``place_margin_m`` and ``margin_sigmas`` (None where the place is not
+    # from a pose)
     confidence_features: dict | None = field(default=None, repr=False)
     stream_features: dict | None = field(default=None, repr=False)  # ``confidence.STREAM_FEATURES``
     query_structure: Structure | None = field(default=None, repr=False)  # the query's blobs
@@ -129,10 +132,37 @@ class Recognition:
             "pose": None if self.pose is None else self.pose.tolist(),
             "place": self.place,
             "place_from": self.place_from,
+            "pose_views": self.pose_views,
+            "pose_sigma_m": self.pose_sigma_m,
             "confidence": self.confidence,
             "frame_confidence": self.frame_confidence,
             "stream": self.stream,
         }
+
+
+def fuse_position(
+    pose: np.ndarray, best: Verification, others: list[tuple[Verification, np.ndarray | None]], gate_m: float
+) -> tuple[np.ndarray, int, float]:
+    """The best match's world ``pose`` of the query, its position replaced by the mean of the positions
+    estimated by the verified candidates within ``gate_m`` of it (``others``: each candidate's verification
+    and estimated position, None without one; the best one's counts too), each weighted by the inverse of
+    its variance ``rmse^2 / inliers``: several map views of one spot, each fitted on its own blobs, locate
+    the query better than one, and a close fit counts for more than a loose one.
+
+    Returns that pose (the orientation stays the best match's), the number of views fused and the
+    position's standard error in metres: the views' weighted spread about the mean and the fused variance
+    ``1 / sum(inliers / rmse^2)``, in quadrature (one view: its ``rmse / sqrt(inliers)``)."""
+    position = pose[:3, 3]
+    near = [(v, e) for v, e in others if v.verified and e is not None and float(np.linalg.norm(e - position)) <= gate_m]
+    views = [(best, position), *near]
+    e = np.array([p for _, p in views])
+    var = np.array([(v.rmse_m**2 if np.isfinite(v.rmse_m) else 0.0) / max(v.inliers, 1) for v, _ in views]) + 1e-12
+    w = 1.0 / var
+    mean = (w / w.sum()) @ e
+    spread2 = float((w / w.sum()) @ ((e - mean) ** 2).sum(axis=1))
+    fused = pose.copy()
+    fused[:3, 3] = mean
+    return fused, len(views), float(np.sqrt(spread2 + 1.0 / w.sum()))
 
 
 class Recognizer:
@@ -152,6 +182,8 @@ class Recognizer:
         the ``expand_k``-th are verified too and all are ranked again (``expand_k = verify_k``: never).
         Matches beyond those (``k > expand_k``) come back unverified (reason ``"unchecked"``).
     streams: the per-stream memory (``Streams()`` by default).
+    confidence: the confidence model; ``"model"`` (default) takes the one stored with the model's
+        calibration (None if it has none), None reports no confidence.
     """
 
     def __init__(
@@ -165,8 +197,9 @@ class Recognizer:
         verify: VerifyConfig | str | None = "model",
         verify_k: int = 10,
         expand_k: int = 20,
-        expand_below: float = 0.9,
+        expand_below: float = 0.5,
         streams: Streams | None = None,
+        confidence: ConfidenceModel | str | None = "model",
     ) -> None:
         if labels not in LABEL_SOURCES:
             raise ValueError(f"unknown label source {labels!r}; valid: {', '.join(LABEL_SOURCES)}")
@@ -197,7 +230,11 @@ class Recognizer:
             verify = VerifyConfig.from_json(stored["config"]) if stored.get("config") else VerifyConfig()
         self.verify_config: VerifyConfig | None = verify
         self.verify_k, self.expand_k, self.expand_below = verify_k, expand_k, expand_below
-        self.confidence_model = ConfidenceModel.from_json(stored["confidence"]) if stored.get("confidence") else None
+        if isinstance(confidence, str):
+            if confidence != "model":
+                raise ValueError(f'confidence must be a ConfidenceModel, "model" or None, got {confidence!r}')
+            confidence = ConfidenceModel.from_json(stored["confidence"]) if stored.get("confidence") else None
+        self.confidence_model: ConfidenceModel | None = confidence
         self.streams = streams if streams is not None else Streams()  # (an empty Streams is falsy)
 
     def labels(self, frame: Frame) -> tuple[np.ndarray, str]:
@@ -306,14 +343,18 @@ class Recognizer:
         best, v = matches[order[0]], verifications[order[0]]
         rel = v.relative_pose if v.verified else None
         pose = best.pose @ rel if rel is not None and best.pose is not None else None
-        place, place_from, margin = best.place, "match", None
+        cm = self.confidence_model
+        rival_m = cm.rival_m if cm is not None else RIVAL_M
+        views, sigma = 0, None
+        if pose is not None:
+            pose, views, sigma = fuse_position(pose, v, [(verifications[i], est[i]) for i in order[1:]], rival_m)
+        place, place_from, margin, margin_sigmas = best.place, "match", None, None
         if pose is not None:
             with self._lock:
                 at = self.db.place_at(pose[:3, 3])
             if at is not None:
                 place, place_from, margin = at[1], "pose", min(at[2], MARGIN_CLIP_M)
-        cm = self.confidence_model
-        rival_m = cm.rival_m if cm is not None else RIVAL_M
+                margin_sigmas = min(margin / max(sigma, 1e-3), MARGIN_SIGMAS_CLIP)
         rival = 0.0
         for i in order[1:]:
             if pose is not None and est[i] is not None:
@@ -339,9 +380,11 @@ class Recognizer:
             "pose": pose,
             "place": place,
             "place_from": place_from,
-            "confidence_features": x | {"place_margin_m": margin},
+            "pose_views": views,
+            "pose_sigma_m": sigma,
+            "confidence_features": x | {"place_margin_m": margin, "margin_sigmas": margin_sigmas},
             "_location": cm.location(x) if cm is not None else None,
-            "_border": cm.border_probability(margin) if cm is not None else 1.0,
+            "_border": cm.border_probability(margin_sigmas) if cm is not None else 1.0,
         }
         return order, out
 

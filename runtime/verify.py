@@ -147,6 +147,7 @@ class Structure:
     areas: np.ndarray
     boxes: np.ndarray
     image_size: tuple[int, int]
+    _usable: dict = field(default_factory=dict, init=False, repr=False)  # ``_usable``'s answers
 
     def __post_init__(self) -> None:
         n = len(self.labels)
@@ -229,10 +230,18 @@ def _failed(reason: str, correspondences: int) -> Verification:
 
 
 def _usable(s: Structure, cfg: VerifyConfig) -> np.ndarray:
-    """Indices of the blobs that can take part: with depth within range, not of an excluded class."""
-    z = s.xyz[:, 2]
-    ok = (z > 0) & (z <= cfg.max_depth_m) & np.isfinite(s.xyz[:, 0]) & np.isfinite(s.xyz[:, 1])
-    return np.flatnonzero(ok & ~_excluded(cfg.exclude_labels)[s.labels])
+    """Indices of the blobs that can take part: with depth within range, not of an excluded class. Kept on
+    the structure per (depth range, excluded classes): a database entry is a candidate again and again."""
+    key = (cfg.max_depth_m, cfg.exclude_labels)
+    idx = s._usable.get(key)
+    if idx is None:
+        z = s.xyz[:, 2]
+        ok = (z > 0) & (z <= cfg.max_depth_m) & np.isfinite(s.xyz[:, 0]) & np.isfinite(s.xyz[:, 1])
+        idx = np.flatnonzero(ok & ~_excluded(cfg.exclude_labels)[s.labels])
+        idx.flags.writeable = False
+        if len(s._usable) < 4:  # one configuration in practice; a few at most
+            s._usable[key] = idx
+    return idx
 
 
 @functools.lru_cache(maxsize=16)
@@ -316,12 +325,13 @@ def _verify_batch(
     mc = min(cfg.max_correspondences, flat.shape[1])
     # The mc heaviest pairs per candidate, heaviest first; ties by index (deterministic).
     order = np.argsort(-flat, axis=1, kind="stable")[:, :mc]
-    w = np.take_along_axis(flat, order, axis=1)  # (k, mc)
+    rows = np.arange(k)[:, None]  # indexes the first axis against (k, ...) index arrays
+    w = flat[rows, order]  # (k, mc)
     valid = w > 0
     count = valid.sum(axis=1)  # (k,)
     a_idx, b_idx = np.divmod(order, nmax)  # query row (into qi), candidate row (into ci)
     qp = q_xyz[a_idx]  # (k, mc, 3)
-    cp = np.take_along_axis(c_xyz, b_idx[..., None], axis=1)  # (k, mc, 3)
+    cp = c_xyz[rows, b_idx]  # (k, mc, 3)
     thr = cfg.inlier_m + cfg.inlier_rel * cp[..., 2]  # (k, mc)
 
     # 2. hypotheses from minimal sets drawn among each candidate's valid correspondences; sets whose
@@ -331,13 +341,12 @@ def _verify_batch(
     draws = _DRAW_FACTOR * h
     picks = (_uniforms((k, draws, min_set), cfg.seed) * np.maximum(count, 1)[:, None, None]).astype(np.int64)
     ok = np.repeat(count[:, None] >= min_set, draws, axis=1)
-    pa_q = [np.take_along_axis(a_idx, picks[..., x], 1) for x in range(min_set)]
-    pa_c = [np.take_along_axis(b_idx, picks[..., x], 1) for x in range(min_set)]
-    kk = np.arange(k)[:, None, None]
+    kk = rows[:, :, None]
+    pa_q, pa_c = a_idx[kk, picks], b_idx[kk, picks]  # (k, draws, s)
     sq, sc, st = qp[kk, picks], cp[kk, picks], thr[kk, picks]  # (k, draws, s, 3), ..., (k, draws, s)
     for x in range(min_set):
         for y in range(x + 1, min_set):
-            ok &= (pa_q[x] != pa_q[y]) & (pa_c[x] != pa_c[y])  # distinct blobs on both sides
+            ok &= (pa_q[..., x] != pa_q[..., y]) & (pa_c[..., x] != pa_c[..., y])  # distinct blobs on both sides
             # a rigid motion keeps distances (and, about y, height differences)
             dq = np.linalg.norm(sq[:, :, x] - sq[:, :, y], axis=-1)
             dc = np.linalg.norm(sc[:, :, x] - sc[:, :, y], axis=-1)
@@ -346,20 +355,19 @@ def _verify_batch(
                 dyq = sq[:, :, x, 1] - sq[:, :, y, 1]
                 ok &= np.abs(dyq - (sc[:, :, x, 1] - sc[:, :, y, 1])) <= st[:, :, x] + st[:, :, y]
     keep = np.argsort(~ok, axis=1, kind="stable")[:, :h]  # passing sets first, in draw order
-    ok = np.take_along_axis(ok, keep, 1)
-    sq = np.take_along_axis(sq, keep[:, :, None, None], 1)
-    sc = np.take_along_axis(sc, keep[:, :, None, None], 1)
+    ok, sq, sc = ok[rows, keep], sq[rows, keep], sc[rows, keep]
     rot, trans = _fit(sq, sc, None, cfg.dof)  # (k, h, 3, 3), (k, h, 3)
 
     # 3. score every hypothesis on every correspondence
-    thr2 = (thr * thr)[:, None].astype(np.float32)  # (k, 1, mc); float32 halves the cost of the big step
-    f32 = np.float32
-    r2 = _residual_sq(rot.astype(f32), trans.astype(f32), qp[:, None].astype(f32), cp[:, None].astype(f32), cfg.dof)
-    inl = (r2 <= thr2) & valid[:, None] & ok[..., None]
-    score = (inl * w[:, None] * _gain(r2, thr2, cfg)).sum(axis=2)
+    thr2 = (thr * thr)[:, None]  # (k, 1, mc)
+    r2 = _residual_sq_all(rot, trans, qp, cp)  # (k, h, mc)
+    # each inlier's weight times its gain, summed per hypothesis; the gain is zero beyond the bound and the
+    # weight zero for the padding, so only the sets that failed the distance test need masking
+    gain = _gain(r2, thr2, cfg) if cfg.score == "msac" else (r2 <= thr2).astype(np.float64)
+    score = np.where(ok, (gain @ w[..., None])[..., 0], -1.0)
     best = np.argmax(score, axis=1)  # (k,)
     sel = np.arange(k)
-    inlier = inl[sel, best]  # (k, mc)
+    inlier = (r2[sel, best] <= thr2[:, 0]) & valid & ok[sel, best][:, None]  # (k, mc)
     r, t = rot[sel, best], trans[sel, best]
 
     # 4. refinement on the inliers, thinned to one-to-one pairs (a blob near two of the same class must
@@ -386,7 +394,7 @@ def _verify_batch(
     rmse = np.sqrt((res2 * inlier).sum(axis=1) / np.maximum(n_inl, 1))
     spread = _spread(q_used, q_xyz, cfg.dof)
     reason = np.where(n_inl < cfg.min_inliers, "too_few_inliers", np.where(spread < cfg.min_spread_m, "degenerate", ""))
-    pairs_all = np.stack([qi[a_idx], np.take_along_axis(c_node, b_idx, 1)], axis=2)  # (k, mc, 2) node indices
+    pairs_all = np.stack([qi[a_idx], c_node[rows, b_idx]], axis=2)  # (k, mc, 2) node indices
     poses = np.zeros((k, 4, 4))
     poses[:, :3, :3], poses[:, :3, 3], poses[:, 3, 3] = r, t, 1.0
     results = []
@@ -453,6 +461,28 @@ def _residual_sq(rot: np.ndarray, trans: np.ndarray, q: np.ndarray, c: np.ndarra
         )
         out = d * d if out is None else out + d * d
     return out
+
+
+def _residual_sq_all(rot: np.ndarray, trans: np.ndarray, q: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``|R_h q_n + t_h - c_n|^2`` of every hypothesis h against every correspondence n, per candidate:
+    R (k, h, 3, 3), t (k, h, 3), q and c (k, n, 3); (k, h, n). The square expanded, ``|q|^2 + |c|^2 + |t|^2
+    + 2 (R^T t).q - 2 t.c - 2 c^T R q``, is one matrix product of per-hypothesis and per-correspondence
+    terms (17 each), far fewer array passes than moving every point by every hypothesis; the cancellation
+    costs ~1e-12 m^2 at street distances (float64), and the result is clipped at zero."""
+    k, n = q.shape[:2]
+    f = np.empty((k, n, 17))
+    f[..., 0] = (q * q).sum(axis=-1) + (c * c).sum(axis=-1)
+    f[..., 1] = 1.0
+    f[..., 2:5] = q
+    f[..., 5:8] = c
+    f[..., 8:] = (c[..., :, None] * q[..., None, :]).reshape(k, n, 9)
+    g = np.empty((*trans.shape[:-1], 17))
+    g[..., 0] = 1.0
+    g[..., 1] = (trans * trans).sum(axis=-1)
+    g[..., 2:5] = 2.0 * (rot * trans[..., :, None]).sum(axis=-2)
+    g[..., 5:8] = -2.0 * trans
+    g[..., 8:] = -2.0 * rot.reshape(*rot.shape[:-2], 9)
+    return np.maximum(g @ np.swapaxes(f, -1, -2), 0.0)
 
 
 def _gain(r2: np.ndarray, thr2: np.ndarray, cfg: VerifyConfig) -> np.ndarray:

@@ -181,7 +181,10 @@ def _fmt_frame(frame: Frame, r: dict, metres: float | None = None) -> str:
     parts = [check, "confidence -" if conf is None else f"confidence {conf:.2f}"]
     pose = r.get("pose")
     if pose is not None:
-        parts.append("at " + ",".join(f"{float(v):.2f}" for v in (pose[0][3], pose[1][3], pose[2][3])))
+        at = "at " + ",".join(f"{float(v):.2f}" for v in (pose[0][3], pose[1][3], pose[2][3]))
+        sigma = r.get("pose_sigma_m")
+        views = r.get("pose_views")
+        parts.append(at if sigma is None else f"{at} +-{sigma:.2f} m from {views} view{'s' * (views != 1)}")
     else:
         parts.append("no pose")
     if best is not None:

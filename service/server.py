@@ -78,6 +78,8 @@ QUERY_RESULT_FIELDS = (
     "inliers",
     "relative_pose",
     "pose",
+    "pose_views",
+    "pose_sigma_m",
     "place",
     "place_from",
     "stream",

@@ -88,19 +88,21 @@ def test_prior_favours_candidates_on_the_track_of_confident_answers():
 
 
 def test_confidence_model_round_trip_and_checks():
-    m = ConfidenceModel(frame=tuple(range(len(FRAME_FEATURES))), stream=(0.0, 1.0, 0.5, 0.2, -1.0), border=(-1.0, 4.0))
+    m = ConfidenceModel(frame=tuple(range(len(FRAME_FEATURES))), stream=(0.0, 1.0, 0.5, 0.2, -1.0), border=(1.5,))
     assert ConfidenceModel.from_json(m.to_json()) == m
     x = dict.fromkeys(FRAME_FEATURES, 0.0) | {"bias": 1.0}
     assert m.location(x) == pytest.approx(0.5)
     assert 0.5 < m.stream_location(dict.fromkeys(STREAM_FEATURES, 1.0)) < 1.0
-    # the border factor: unsure on a border, sure a metre or two from it, 1 where the place is no pose's
-    assert m.border_probability(0.0) < 0.5 < m.border_probability(1.0) < m.border_probability(2.0)
+    # the border factor: a coin toss on a border, surer the more standard errors the position is from it,
+    # 1 where the place is no pose's
+    assert m.border_probability(0.0) == pytest.approx(0.5)
+    assert 0.5 < m.border_probability(1.0) < m.border_probability(3.0) < 1.0
     assert m.border_probability(None) == 1.0 and ConfidenceModel(frame=m.frame).border_probability(0.0) == 1.0
     assert ConfidenceModel(frame=m.frame).stream_location(dict.fromkeys(STREAM_FEATURES, 1.0)) is None
     with pytest.raises(ValueError, match="frame weights"):
         ConfidenceModel(frame=(1.0,))
     with pytest.raises(ValueError, match="border weights must be finite"):
-        ConfidenceModel(frame=m.frame, border=(1.0, float("nan")))
+        ConfidenceModel(frame=m.frame, border=(float("nan"),))
     with pytest.raises(ValueError, match="vpr-calibrate"):
         ConfidenceModel.from_json({**m.to_json(), "frame_features": ["bias", "other"]})
     assert logit(1.0) == 12.0 and logit(0.0) == -12.0

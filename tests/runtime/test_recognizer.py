@@ -10,7 +10,8 @@ import pytest
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.placedb import PlaceDB
 from vpr.runtime.readers import open_dataset
-from vpr.runtime.recognizer import STAGES, Recognizer
+from vpr.runtime.recognizer import STAGES, Recognizer, fuse_position
+from vpr.runtime.verify import Verification
 
 
 @pytest.fixture(scope="module")
@@ -172,7 +173,9 @@ def test_streams_agree_along_a_traversal_and_bad_names_are_refused_first(tiny_mo
     from vpr.runtime.confidence import FRAME_FEATURES, ConfidenceModel, StreamConfig, StreamLimitError, Streams
 
     emb = Embedder(tiny_model)
-    rec = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), streams=Streams(StreamConfig(max_streams=1)))
+    # the tiny world's frames are 5 m apart: a step of 6 m per frame keeps consecutive answers agreeing
+    streams = Streams(StreamConfig(max_streams=1, step_m=6.0))
+    rec = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), streams=streams)
     # a confidence model that is sure of every verified match, so the stream's prior and agreement act
     rec.confidence_model = ConfidenceModel(
         frame=tuple(5.0 if f == "verified" else 0.0 for f in FRAME_FEATURES), stream=(-1.0, 1.0, 1.0, 0.0, -1.0)
@@ -206,3 +209,32 @@ def test_unsure_answers_look_further_and_long_lists_come_back_unchecked(tiny_mod
         Recognizer(emb, db, verify_k=5, expand_k=2)
     with pytest.raises(ValueError, match="probability"):
         Recognizer(emb, db, expand_below=2.0)
+
+
+def _verification(verified: bool, support: float, rmse_m: float = 0.3, inliers: int = 9) -> Verification:
+    empty = np.zeros((0, 2), np.int64)
+    return Verification(verified, None, inliers, 20, support, rmse_m, 3.0, np.eye(4), empty, empty)
+
+
+def test_fuse_position_averages_the_verified_views_near_the_best_one():
+    pose = np.eye(4)
+    pose[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # turned: the orientation stays the best match's
+    others = [
+        (_verification(True, 2.0), np.array([1.0, 0.0, 0.0])),  # near: fused
+        (_verification(True, 9.0), np.array([10.0, 0.0, 0.0])),  # beyond the gate: another spot
+        (_verification(False, 9.0), np.array([0.5, 0.0, 0.0])),  # not verified: left out
+        (_verification(True, 9.0), None),  # no position (an entry without a pose)
+    ]
+    best = _verification(True, 6.0, rmse_m=0.3, inliers=9)  # variance 0.01, the near one's 0.03
+    others[0] = (_verification(True, 2.0, rmse_m=0.6, inliers=12), others[0][1])
+    fused, views, sigma = fuse_position(pose, best, others, 5.0)
+    assert views == 2
+    np.testing.assert_allclose(fused[:3, 3], [0.25, 0.0, 0.0])  # weights 100 and 33.3
+    np.testing.assert_array_equal(fused[:3, :3], pose[:3, :3])
+    spread2 = 0.75 * 0.25**2 + 0.25 * 0.75**2
+    assert sigma == pytest.approx(np.sqrt(spread2 + 1 / (100 + 100 / 3)))
+    assert pose[0, 3] == 0.0  # the input is not changed
+    # alone: the position is the best match's, its error the fit's
+    alone, views, sigma = fuse_position(pose, _verification(True, 6.0, rmse_m=0.3, inliers=9), [], 5.0)
+    assert views == 1 and sigma == pytest.approx(0.1)
+    np.testing.assert_array_equal(alone, pose)

@@ -216,9 +216,11 @@ def test_a_message_is_bounded_as_a_whole_and_each_frame_at_the_transport(tiny_mo
 def test_beyond_the_queue_requests_get_busy_at_once_and_every_request_one_reply(tiny_model, tmp_path):
     with _gated(tiny_model, tmp_path, max_queue=6, max_queue_per_client=4) as (srv, gate):
         a, b = _dealer(srv.endpoint), _dealer(srv.endpoint)
-        for i in range(20):
+        _send(a, "ping", 0)
+        assert _wait_for(lambda: gate.calls == 1)  # the first one at the worker (held) before the others come
+        for i in range(1, 20):
             _send(a, "ping", i)
-        # one at the worker (held), four queued: the other fifteen are answered now, while the worker waits
+        # one at the worker, four queued: the other fifteen are answered now, while the worker waits
         busy = _replies(a, 15, timeout_s=5)
         assert len(busy) == 15 and {r["error"]["code"] for r in busy} == {P.BUSY}
         assert {r["id"] for r in busy} == set(range(5, 20))
