@@ -48,7 +48,11 @@ A child frame seen with two parents keeps the first one.
 Pairing: colour and depth by nearest header stamp, within ``sync_ms`` milliseconds (20 by default),
 greedily by smallest difference, each message used at most once (``tum.associate``); a colour image
 without a depth partner is skipped (``RosbagDataset.unpaired`` counts them). ``every=N`` keeps every N-th
-pair.
+pair. Header stamps must strictly increase, in log order, on the colour, the depth and a pose topic: a
+repeated or earlier stamp (a reset clock, two drivers on one topic) is a ``ValueError`` naming the topic
+and the message (``/tf`` is not checked: transforms of many frames interleave on it, and are sorted).
+A bag that cannot be read to the end (fewer messages than its index lists, or a reader error part-way) is
+a ``ValueError`` saying so: a truncated recording is refused, not read in part.
 
 Memory. Construction reads the bag once, streaming, with a progress bar, keeping for each colour and depth
 message only its log time, header stamp, connection and frame id (a few dozen bytes, whatever the image
@@ -306,6 +310,21 @@ def decode_depth(msg: Any, msgtype: str, where: str) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ poses
+def _check_increasing(where: str, topic: str, stamps: np.ndarray, logs: Sequence[int] | None) -> None:
+    """ValueError naming the topic and the message unless the header ``stamps`` (ns, in log order) strictly
+    increase: a repeated or earlier stamp is a reset clock, two drivers on one topic, or a re-recorded bag,
+    and pairing and interpolating by stamp would then give wrong frames."""
+    bad = np.flatnonzero(np.diff(stamps) <= 0)
+    if len(bad):
+        i = int(bad[0]) + 1
+        word = "repeats" if stamps[i] == stamps[i - 1] else "is earlier than"
+        logged = "" if logs is None else f" (logged at {stamp_text(int(logs[i]))})"
+        raise ValueError(
+            f"{where}: on {topic}, the header stamp {stamp_text(int(stamps[i]))} of message {i + 1}{logged} {word} "
+            f"the one before it ({stamp_text(int(stamps[i - 1]))}); a recording's stamps must increase"
+        )
+
+
 class PoseTrack:
     """Samples of one moving transform: header stamps (ns) and rows ``tx ty tz qx qy qz qw``, compact.
 
@@ -324,6 +343,11 @@ class PoseTrack:
 
     def __len__(self) -> int:
         return len(self._stamps)
+
+    @property
+    def stamps(self) -> array:
+        """The samples' header stamps (ns) as added."""
+        return self._stamps
 
     def samples(self, where: str) -> tuple[int, np.ndarray, np.ndarray]:
         """``(origin ns, seconds since origin, rows)`` sorted by stamp, quaternions normalised
@@ -497,7 +521,7 @@ def open_reader(path: Path) -> Any:
     except FileNotFoundError:
         raise
     except Exception as e:  # rosbags raises its own error types, and KeyError/struct.error on corrupt files
-        raise ValueError(f"could not read the ROS bag {path}: {e}") from None
+        raise ValueError(f"could not read the ROS bag {path} (is it truncated or damaged?): {e}") from None
     return reader
 
 
@@ -721,8 +745,10 @@ class RosbagDataset(Dataset):
         tree = TfTree({}, {})
         total = sum(c.msgcount for c in conns)
         bar = tqdm(total=total, desc=f"scanning {path.name}", unit="msg", disable=not progress)
+        read, t = 0, None
         try:
             for conn, t, raw in reader.messages(connections=conns):
+                read += 1
                 bar.update(1)
                 k = index[id(conn)]
                 role = role_of[k]
@@ -746,8 +772,24 @@ class RosbagDataset(Dataset):
                     track.add(_msg_stamp_ns(msg.header), pose.position, pose.orientation)
                 else:
                     tree.add(reader.deserialize(raw, conn.msgtype), is_static=role == "tf_static")
+        except ValueError:
+            raise
+        except Exception as e:  # rosbags' and sqlite3's own errors, struct.error on a cut-off chunk
+            after = "at the start" if t is None else f"after log time {stamp_text(t)}"
+            raise ValueError(
+                f"{where}: could not read on {after} ({type(e).__name__}: {e}); is the bag truncated or damaged?"
+            ) from None
         finally:
             bar.close()
+        if read < total:
+            raise ValueError(
+                f"{where}: its index lists {total} messages on the topics read, but only {read} could be read "
+                "(a truncated bag?)"
+            )
+        for name, lists in ((ch.rgb, colour), (ch.depth, depth)):
+            _check_increasing(where, name, np.frombuffer(lists["stamp"], dtype=np.int64), lists["log"])
+        if ch.pose is not None and ch.pose_kind != "tf":
+            _check_increasing(where, ch.pose, np.frombuffer(track.stamps, dtype=np.int64), None)
 
         if not colour["log"]:
             raise ValueError(f"{where}: no messages on the colour topic {ch.rgb}")

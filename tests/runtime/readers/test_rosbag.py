@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import pickle
+import re
 import struct
 import sys
 from dataclasses import dataclass, field
@@ -480,3 +481,48 @@ def test_missing_topics_bad_input_and_rosbags_missing(tmp_path: Path, monkeypatc
         monkeypatch.setitem(sys.modules, name, None)
     with pytest.raises(ImportError, match=r"pip install 'graphvpr\[recordings\]'"):
         RosbagDataset(path, progress=False)
+
+
+def _frames_bag(path: Path, ros: int, colour_ms: tuple[int, ...], storage: str = "sqlite3") -> Bag:
+    """Colour + 16UC1 depth at the given header stamps (ms after T0), logged 100 ms apart in that order."""
+    bag = Bag(path, ros, storage)
+    rng = np.random.default_rng(2)
+    for n, ms in enumerate(colour_ms):
+        log = T0 + 100 * MS * n
+        bag.image("/cam/rgb", T0 + ms * MS, "rgb8", rng.integers(0, 256, (H, W, 3), dtype=np.uint8), log_ns=log)
+        depth = rng.integers(1, 8000, (H, W), dtype=np.uint16)
+        bag.image("/cam/depth", T0 + ms * MS, "16UC1", depth, log_ns=log + MS)
+    return bag
+
+
+@pytest.mark.parametrize(("stamps", "word"), [((0, 100, 50), "is earlier than"), ((0, 100, 100), "repeats")])
+def test_colour_stamps_out_of_order_or_repeated_are_refused(tmp_path: Path, stamps, word) -> None:
+    path = _frames_bag(tmp_path / "bag", 2, stamps).write()
+    pattern = rf"ROS bag {path}: on /cam/rgb, the header stamp \S+ of message 3 \(logged at \S+\) {word} the one"
+    with pytest.raises(ValueError, match=pattern):
+        RosbagDataset(path, intrinsics=K, progress=False)
+
+
+def test_pose_stamps_going_back_are_refused(tmp_path: Path) -> None:
+    bag = _frames_bag(tmp_path / "bag", 2, (0, 100, 200))
+    for n, ms in enumerate((0, 200, 150)):  # logged in order, stamped out of order
+        msg = bag.T["geometry_msgs/msg/PoseStamped"](
+            header=bag.header(T0 + ms * MS, "map"), pose=bag._pose((float(n), 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        )
+        bag.add("/pose", "geometry_msgs/msg/PoseStamped", msg, T0 + 100 * MS * n + 2 * MS)
+    path = bag.write()
+    with pytest.raises(ValueError, match=r"on /pose, the header stamp \S+ of message 3 is earlier than the one"):
+        RosbagDataset(path, intrinsics=K, pose_topic="/pose", progress=False)
+
+
+@pytest.mark.parametrize(("ros", "storage"), [(2, "sqlite3"), (2, "mcap"), (1, "")])
+def test_a_truncated_bag_is_refused_naming_it(tmp_path: Path, ros: int, storage: str) -> None:
+    name = "drive.bag" if ros == 1 else "drive"
+    path = _frames_bag(tmp_path / name, ros, tuple(range(0, 2000, 100)), storage or "sqlite3").write()
+    assert len(RosbagDataset(path, intrinsics=K, progress=False)) == 20  # whole, it reads
+    data = path if ros == 1 else next(p for p in path.iterdir() if p.suffix in (".db3", ".mcap"))
+    size = data.stat().st_size
+    with open(data, "r+b") as f:
+        f.truncate(size // 2)
+    with pytest.raises(ValueError, match=re.escape(str(path)) + r".*(truncated|damaged)"):
+        RosbagDataset(path, intrinsics=K, progress=False)
