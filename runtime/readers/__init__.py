@@ -156,6 +156,11 @@ READER_OPTIONS: dict[str, ReaderOption] = {
         "a ROS bag's camera frame for poses from /tf (default: the colour images' frame_id)",
     ),
     "every": ReaderOption("--every", "N", "keep every N-th colour/depth pair of a ROS bag (default 1)"),
+    "depth_scale": ReaderOption(
+        "--depth-scale",
+        "UNITS",
+        "a TUM folder's depth PNG units per metre (TUM's 5000 by default; 1000 for millimetres)",
+    ),
 }
 
 #: Which reader options each format takes, and how: the option's value -> (keyword argument of the
@@ -164,6 +169,7 @@ FORMAT_OPTIONS: dict[type[Dataset], dict[str, Callable[[Any], tuple[str, Any]]]]
     TumDataset: {
         "intrinsics": lambda v: ("intrinsics", v),
         "sync_ms": lambda v: ("max_difference", _seconds_from_ms(v)),
+        "depth_scale": lambda v: ("depth_scale", _positive(v, "--depth-scale", "depth units per metre")),
     },
     RosbagDataset: {
         "intrinsics": lambda v: ("intrinsics", v),

@@ -5,20 +5,24 @@
                        [--rgb-topic T] [--depth-topic T] [--info-topic T] [--pose-topic T]
                        [--world-frame F] [--camera-frame F]
     vpr-data convert PATH --to tum|rosbag2|rosbag1 OUT [--condition day] [--camera forward] [--sequence NAME]
+                     [--tum-depth-scale UNITS]
 
 ``info`` prints the format, the number of frames, the sequences, conditions and cameras, the number of
 places, the image size (of the first frame, which is loaded and so checked) and a table of frames per
 camera and condition. The reader options go to the reader of a format that takes them
 (``vpr.runtime.readers.READER_OPTIONS``: ``--intrinsics`` and ``--sync-ms`` for a TUM RGB-D folder and a
-ROS bag, the topic and frame flags and ``--every`` for a ROS bag), and are an error for any other.
+ROS bag, ``--depth-scale`` for a TUM folder, the topic and frame flags and ``--every`` for a ROS bag), and
+are an error for any other.
 
 ``convert`` writes one traversal of one camera (select it with the filters) as a recording:
 ``--to tum``, a TUM RGB-D folder (``vpr.runtime.readers.tum.write_tum``: 10 Hz from 1000000000.0 s, the
 poses as ``groundtruth.txt``, no labels or place ids; depth beyond 13.107 m, the most a TUM depth PNG
-holds, is written as no reading); ``--to rosbag2``, a ROS 2 bag folder (sqlite3), and ``--to rosbag1``, a
-ROS 1 ``.bag`` file (``vpr.runtime.readers.rosbag.write_rosbag2``/``write_rosbag1``: realsense2_camera's
-topics, 16UC1 millimetre depth, CameraInfo, the poses as ``/camera/pose``, 10 Hz from 1000000000.0 s). It
-prints how to read the recording back.
+holds at TUM's 5000 units a metre, is written as no reading: ``--tum-depth-scale 1000`` stores millimetres
+instead, to 65.535 m, for outdoor worlds, read back with ``--depth-scale 1000``); ``--to rosbag2``, a ROS
+2 bag folder (sqlite3), and ``--to rosbag1``, a ROS 1 ``.bag`` file
+(``vpr.runtime.readers.rosbag.write_rosbag2``/``write_rosbag1``: realsense2_camera's topics, 16UC1
+millimetre depth, CameraInfo, the poses as ``/camera/pose``, 10 Hz from 1000000000.0 s). It prints how to
+read the recording back.
 
 A bad path or a malformed dataset prints ``vpr-data: error: <message>`` and exits 2.
 """
@@ -36,7 +40,7 @@ from tqdm import tqdm
 
 from vpr.runtime.readers import READER_OPTIONS, Dataset, open_dataset, open_frames, reader_kwargs
 from vpr.runtime.readers.rosbag import write_rosbag1, write_rosbag2
-from vpr.runtime.readers.tum import WRITE_RATE_HZ, WRITE_START, write_tum
+from vpr.runtime.readers.tum import DEPTH_UNITS_PER_METRE, WRITE_RATE_HZ, WRITE_START, write_tum
 
 PROG = "vpr-data"
 
@@ -108,6 +112,13 @@ def build_parser() -> argparse.ArgumentParser:
         "out", metavar="OUT", type=Path, help="the recording to write (TUM: a new or empty folder; a bag: a new path)"
     )
     convert.add_argument("--quiet", action="store_true", help="no progress bar")
+    convert.add_argument(
+        "--tum-depth-scale",
+        type=float,
+        default=DEPTH_UNITS_PER_METRE,
+        metavar="UNITS",
+        help="--to tum: depth PNG units per metre (TUM's 5000 holds 13.1 m; 1000, millimetres, holds 65.5 m)",
+    )
     for sp in (info, convert):
         for flag, what in (("--condition", "conditions"), ("--camera", "cameras"), ("--sequence", "sequences")):
             sp.add_argument(
@@ -156,9 +167,12 @@ def summarize(ds: Dataset, out: TextIO) -> None:
     out.write("\n".join(lines) + "\n")
 
 
-def convert(ds: Dataset, to: str, out: Path, progress: bool = True) -> Path:
+def convert(
+    ds: Dataset, to: str, out: Path, progress: bool = True, tum_depth_scale: float = DEPTH_UNITS_PER_METRE
+) -> Path:
     """Write the frames of ``ds`` (one sequence, one camera, else ``ValueError`` listing them) in the
-    format ``to`` (``CONVERT_FORMATS``) to ``out``; returns the folder written."""
+    format ``to`` (``CONVERT_FORMATS``) to ``out``; returns the folder written. ``tum_depth_scale``: a TUM
+    folder's depth PNG units per metre (``write_tum``'s ``depth_scale``)."""
     if to not in CONVERT_FORMATS:
         raise ValueError(f"unknown format {to!r} to convert to; valid: {', '.join(CONVERT_FORMATS)}")
     several = [
@@ -176,7 +190,7 @@ def convert(ds: Dataset, to: str, out: Path, progress: bool = True) -> Path:
         return write_rosbag2(frames, out)
     if to == "rosbag1":
         return write_rosbag1(frames, out)
-    return write_tum(frames, out)
+    return write_tum(frames, out, depth_scale=tum_depth_scale)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -193,9 +207,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             ds = open_frames(args.path, conditions, cameras, sequences, options=reader_options(args))
             intrinsics = ",".join(f"{v:g}" for v in ds[0].intrinsics.as_tuple())
-            out = convert(ds, args.to, args.out, progress=not args.quiet)
+            out = convert(ds, args.to, args.out, progress=not args.quiet, tum_depth_scale=args.tum_depth_scale)
             if args.to == "tum":
-                what, how = "a TUM RGB-D folder", f"read it with --intrinsics {intrinsics}"
+                mm = args.tum_depth_scale != DEPTH_UNITS_PER_METRE
+                scale = f" --depth-scale {args.tum_depth_scale:g}" if mm else ""
+                what, how = "a TUM RGB-D folder", f"read it with --intrinsics {intrinsics}{scale}"
             else:
                 what = "a ROS 2 bag" if args.to == "rosbag2" else "a ROS 1 bag"
                 how = "read it as it is (topics, camera info and poses are found by type)"

@@ -9,6 +9,9 @@ Layout (one folder, one recording; https://cvg.cit.tum.de/data/datasets/rgbd-dat
     rgb/*.png          8-bit colour, 640x480 (BGRA also accepted, alpha dropped)
     depth/*.png        16-bit, 1 channel, registered to the colour image; metres = value / 5000; 0 = no reading
 
+(Folders in TUM's layout from other sensors often store millimetres: ``depth_scale=1000``, the reader option
+``--depth-scale 1000``; 5000, TUM's, is the default. 16 bits at 5000 per metre hold 13.1 m, at 1000 65.5 m.)
+
 File names are relative to the folder. Timestamps are seconds (Unix time). In all three text files a line
 starting with ``#`` is a comment and blank lines are skipped; fields are separated by white space. Every
 other line must have exactly 2 fields (``rgb.txt``, ``depth.txt``) or 8 numbers (``groundtruth.txt``), and
@@ -119,10 +122,12 @@ class TumOptions:
 
     max_difference: float = 0.02
     max_pose_gap: float = 0.1
+    depth_scale: float = DEPTH_UNITS_PER_METRE  # depth PNG units per metre
 
     def __post_init__(self) -> None:
         for name in ("max_difference", "max_pose_gap"):
             check_positive(name, getattr(self, name), "seconds")
+        check_positive("depth_scale", self.depth_scale, "depth units per metre")
 
 
 @dataclass(frozen=True)
@@ -328,7 +333,8 @@ class TumDataset(Dataset):
     """Frames of a TUM RGB-D folder: colour frames paired with depth, in ``rgb.txt`` order.
 
     ``intrinsics`` as in the module docstring; ``max_difference`` (seconds) limits the colour-depth
-    association, ``max_pose_gap`` (seconds) the ground-truth gap a pose is interpolated across.
+    association, ``max_pose_gap`` (seconds) the ground-truth gap a pose is interpolated across;
+    ``depth_scale`` is the depth PNGs' units per metre (TUM's 5000, or 1000 for millimetres).
     ``unpaired`` is the number of colour frames skipped for want of a depth partner, ``camera_model`` the
     intrinsics used, ``has_groundtruth`` whether the folder has a ``groundtruth.txt``.
     """
@@ -341,11 +347,12 @@ class TumDataset(Dataset):
         intrinsics: str | Sequence[float] | Intrinsics | None = None,
         max_difference: float = 0.02,
         max_pose_gap: float = 0.1,
+        depth_scale: float = DEPTH_UNITS_PER_METRE,
     ) -> None:
         root = Path(root)
         if not root.is_dir():
             raise FileNotFoundError(f"TUM RGB-D folder not found: {root}")
-        self.options = TumOptions(max_difference=max_difference, max_pose_gap=max_pose_gap)
+        self.options = TumOptions(max_difference=max_difference, max_pose_gap=max_pose_gap, depth_scale=depth_scale)
         sequence = root.resolve().name
         self.camera_model = camera_model(intrinsics, sequence)
         colour = read_stamped_list(root / RGB_LIST, root)
@@ -384,7 +391,7 @@ class TumDataset(Dataset):
         rgb = read_image(record.rgb, what="TUM rgb", bit_depth=8, channels=(3, 4))
         raw_depth = read_image(record.depth, what="TUM depth", bit_depth=16, channels=(1,))
         check_same_shape(("rgb", record.rgb, rgb), ("depth", record.depth, raw_depth))
-        depth = depth_to_metres(raw_depth, 1.0 / DEPTH_UNITS_PER_METRE)
+        depth = depth_to_metres(raw_depth, 1.0 / self.options.depth_scale)
         intrinsics = self.camera_model.for_size((rgb.shape[1], rgb.shape[0]))
         return frame_from_parts(record, bgr_to_rgb(rgb), depth, None, intrinsics)
 
@@ -431,10 +438,11 @@ def _check_rotation(pose: np.ndarray, where: str) -> None:
         raise ValueError(f"{where}: the pose's rotation is not a rotation matrix; TUM stores a unit quaternion")
 
 
-def _depth_units(depth: np.ndarray) -> np.ndarray:
-    """Metres (NaN = no reading) -> TUM's 16-bit units; readings beyond ``MAX_DEPTH_M`` become 0 (no reading)."""
+def _depth_units(depth: np.ndarray, scale: float = DEPTH_UNITS_PER_METRE) -> np.ndarray:
+    """Metres (NaN = no reading) -> 16-bit units, ``scale`` a metre; readings beyond ``65535 / scale`` metres
+    (``MAX_DEPTH_M`` at TUM's scale) become 0 (no reading)."""
     with np.errstate(invalid="ignore"):
-        units = np.rint(depth.astype(np.float64) * DEPTH_UNITS_PER_METRE)
+        units = np.rint(depth.astype(np.float64) * scale)
         units[~np.isfinite(units) | (units <= 0) | (units > 65535)] = 0
     return units.astype(np.uint16)
 
@@ -451,12 +459,14 @@ def write_tum(
     start: float = WRITE_START,
     rate_hz: float = WRITE_RATE_HZ,
     depth_offset: float = 0.0,
+    depth_scale: float = DEPTH_UNITS_PER_METRE,
 ) -> Path:
     """Write ``frames`` (one camera: the same image size and intrinsics throughout) as a TUM RGB-D folder
     ``out`` and return it. Frame ``k`` is stamped ``start + k / rate_hz`` seconds (colour; its depth
     ``depth_offset`` later). ``rgb/<stamp>.png``: 8-bit colour; ``depth/<stamp>.png``: 16-bit, 5000 per
-    metre, 0 where the depth is NaN, not positive or deeper than ``MAX_DEPTH_M`` (13.107 m, the most the
-    format holds); ``groundtruth.txt``: each frame's camera-to-world pose at its colour stamp (frames
+    metre (``depth_scale``: TUM's; 1000 stores millimetres, read them with ``depth_scale=1000``), 0 where
+    the depth is NaN, not positive or deeper than ``65535 / depth_scale`` (13.107 m at TUM's scale, the
+    most the format holds); ``groundtruth.txt``: each frame's camera-to-world pose at its colour stamp (frames
     without a pose have no line; without any pose there is no file). ``rgb.txt``'s header comment names
     the intrinsics, which TUM has no file for.
 
@@ -464,6 +474,7 @@ def write_tum(
     and renamed when complete, so an error (``ValueError`` naming the frame) leaves nothing half-written.
     """
     out = Path(out)
+    check_positive("depth_scale", depth_scale, "depth units per metre")
     for name, value in (("start", start), ("rate_hz", rate_hz), ("depth_offset", depth_offset)):
         if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
             raise ValueError(f"{name} must be a finite number, got {value!r}")
@@ -486,7 +497,7 @@ def write_tum(
             stamp = f"{start + k / rate_hz:.6f}"
             depth_stamp = f"{start + k / rate_hz + depth_offset:.6f}"
             _imwrite(tmp / "rgb" / f"{stamp}.png", np.ascontiguousarray(frame.rgb[:, :, ::-1]))
-            _imwrite(tmp / "depth" / f"{depth_stamp}.png", _depth_units(frame.depth))
+            _imwrite(tmp / "depth" / f"{depth_stamp}.png", _depth_units(frame.depth, depth_scale))
             rgb_lines.append(f"{stamp} rgb/{stamp}.png")
             depth_lines.append(f"{depth_stamp} depth/{depth_stamp}.png")
             if frame.pose is not None:

@@ -195,3 +195,34 @@ def test_reader_kwargs_translates_for_the_format(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="already open"):
         open_frames(ds, options={"sync_ms": 10})
     assert open_frames(ds, options={"sync_ms": None}) is ds
+
+
+def test_millimetre_depth_holds_an_outdoor_range(tmp_path: Path, capsys) -> None:
+    f = _frame(0)
+    depth = f.depth.copy()
+    depth[1, :3] = (30.0, 65.535, 70.0)
+    f = Frame(f.rgb, depth, None, f.intrinsics, f.pose, f.meta)
+    out = write_tum([f], tmp_path / "mm", depth_scale=1000)
+    back = TumDataset(out, intrinsics=(10, 10, 4, 3), depth_scale=1000)[0].depth
+    held = np.isfinite(depth) & (depth <= 65.535)
+    assert np.all(np.abs(back[held] - depth[held]) <= 1 / 1000 + 1e-6) and np.isnan(back[1, 2])
+    # read at TUM's scale, the same PNGs are 5 times too near: the scale is the reader's to be told
+    assert TumDataset(out, intrinsics=(10, 10, 4, 3))[0].depth[1, 0] == pytest.approx(6.0)
+    assert reader_kwargs(out, {"depth_scale": "1000"}) == {"depth_scale": 1000.0}
+    with pytest.raises(ValueError, match="--depth-scale takes a positive number of depth units per metre"):
+        reader_kwargs(out, {"depth_scale": "0"})
+    with pytest.raises(ValueError, match="depth_scale must be a positive number"):
+        write_tum([f], tmp_path / "bad", depth_scale=-1)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_convert_with_millimetre_depth_says_how_to_read_it(tiny_world: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "tum-mm"
+    argv = ["convert", str(tiny_world), "--to", "tum", str(out), "--condition", "day", "--camera", "forward"]
+    assert main([*argv, "--tum-depth-scale", "1000", "--quiet"]) == 0
+    assert f"read it with --intrinsics {TINY_INTRINSICS} --depth-scale 1000" in capsys.readouterr().out
+    ours = open_dataset(tiny_world).select(conditions={"day"}, cameras={"forward"})[0].depth
+    back = open_frames(out, options={"intrinsics": TINY_INTRINSICS, "depth_scale": "1000"})[0].depth
+    held = np.isfinite(ours) & (ours <= 65.535)
+    assert held.any() and np.nanmax(ours) > 13.2  # deeper than TUM's scale holds, all kept
+    assert np.all(np.abs(back[held] - ours[held]) <= 1 / 1000 + 1e-6)
