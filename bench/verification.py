@@ -92,9 +92,9 @@ def run_world(
     rows, curves, costs = [], {}, {}
     for lname, source in LABELS.items():
         db = PlaceDB(emb.dim, emb.model_id)
-        enrol = Recognizer(emb, db, segmenter=seg, labels=source)
+        enroller = Recognizer(emb, db, segmenter=seg, labels=source)
         for frame in ds.select(conditions={MAP[0]}, cameras={MAP[1]}):
-            enrol.enrol(frame, frame.meta.place)
+            enroller.enroll(frame, frame.meta.place)
         for qname, (cond, cam) in QUERIES.items():
             part = ds.select(conditions={cond}, cameras={cam})
             for mode in MODES:

@@ -558,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated query traversals CONDITION/CAMERA, one setting each (default: %(default)s)",
     )
     p.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of: %(default)s")
-    p.add_argument("--split", choices=SPLITS, default="positions", help="which frames train, enrol and query")
+    p.add_argument("--split", choices=SPLITS, default="positions", help="which frames train, enroll and query")
     p.add_argument("--split-seed", type=int, default=0, help="seed of the position cut (vpr-train's --seed)")
     p.add_argument("--model", type=Path, help="ONNX graph model (default: the shipped one)")
     p.add_argument("--segmenter", type=Path, help="ONNX segmenter: adds the 'ours (predicted labels)' row")

@@ -90,7 +90,7 @@ def calibrate(
     rec = Recognizer(embedder, db, segmenter=seg, labels=labels, verify=cfg, confidence=None)
     for frame in tqdm(map_ds, desc="map", unit="frame", disable=not progress):
         if frame.meta.place >= 0:
-            rec.enrol(frame, frame.meta.place)
+            rec.enroll(frame, frame.meta.place)
     if not len(db):
         raise ValueError("none of the map frames has a place label")
 

@@ -20,7 +20,7 @@ folder; an error for a format that does not take them). ``build`` refuses to rep
 
 ``eval`` verifies the matches geometrically by default (``Recognizer``; ``--no-verify`` for the embedding
 alone), ``--streams`` sends each sequence and camera as one stream, ``--viz DIR`` draws the first queries'
-best matches. Each entry ``build`` enrols keeps its scene structure, so that it can be verified.
+best matches. Each entry ``build`` enrolls keeps its scene structure, so that it can be verified.
 
 Recordings (TUM RGB-D folders, robot logs) have poses but no place ids (``meta.place == -1``). ``build``
 gives such frames places from their poses: each sequence and camera's camera path (in dataset order, 3-D
@@ -149,7 +149,7 @@ def build_db(
     class_map: str | Path | None = None,
     place_spacing: float = 5.0,
 ) -> Path:
-    """Enrol every (filtered) frame of a dataset that has a place label, or else a pose (a place from the
+    """Enroll every (filtered) frame of a dataset that has a place label, or else a pose (a place from the
     pose: ``places_from_poses``, ``place_spacing`` metres of camera path); returns the saved file. Each
     entry's metadata says where its labels came from (``"frame"`` or ``"segmenter <id>"``)."""
     out = Path(out)
@@ -170,7 +170,7 @@ def build_db(
     skipped = int((places < 0).sum())
     if skipped == len(ds):
         raise ValueError(
-            f"none of the {len(ds)} frames has a place label or a pose; nothing to enrol "
+            f"none of the {len(ds)} frames has a place label or a pose; nothing to enroll "
             "(a recording needs its ground-truth poses, e.g. a TUM folder's groundtruth.txt)"
         )
     seg = open_segmenter(ds, labels, segmenter, class_map)
@@ -178,7 +178,7 @@ def build_db(
     for i, frame in enumerate(tqdm(ds, total=len(ds), desc="enrolling", unit="frame", disable=not progress)):
         if places[i] < 0:
             continue
-        rec.enrol(frame, int(places[i]), _entry_metadata(frame, seg, labels, bool(derived[i] >= 0)))
+        rec.enroll(frame, int(places[i]), _entry_metadata(frame, seg, labels, bool(derived[i] >= 0)))
     made = derived[derived >= 0]
     if len(made):
         print(
@@ -399,7 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--segmenter", type=Path, help="ONNX segmenter (default: the shipped one)")
         sp.add_argument("--class-map", type=Path, help="class-map JSON for a segmenter of your own (docs/segmenter.md)")
 
-    b = sub.add_parser("build", help="enrol a dataset's frames into a place database")
+    b = sub.add_parser("build", help="enroll a dataset's frames into a place database")
     b.add_argument("dataset", type=Path, help="dataset folder (any format the readers know)")
     b.add_argument("--out", type=Path, required=True, help="places.npz to write")
     model(b)

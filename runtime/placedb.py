@@ -302,7 +302,7 @@ class PlaceDB:
         metadata: Sequence[dict] | None = None,
         structures: Sequence[Structure | None] | None = None,
     ) -> np.ndarray:
-        """Enrol entries; returns their new entry ids ([N] int64).
+        """Enroll entries; returns their new entry ids ([N] int64).
 
         Args:
             embeddings: [N, D] (or one [D]) finite real vectors, none all-zero; stored L2-normalised.

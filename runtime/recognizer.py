@@ -405,7 +405,7 @@ class Recognizer:
             out["stream"] = {"name": stream, "agreeing": int(sx["agreeing"])}
         return out
 
-    def enrol(self, frame: Frame, place: int, metadata: dict | None = None) -> int:
+    def enroll(self, frame: Frame, place: int, metadata: dict | None = None) -> int:
         """Add the frame to the database as a view of ``place`` (its pose too, if it has one, and its
         scene structure for verification); returns the new entry id. The database is changed in memory
         only: save it to keep it."""

@@ -9,7 +9,7 @@
 
 Requests use a REQ socket and the "Lazy Pirate" pattern: wait ``timeout_ms`` for the reply; if none
 comes, close the socket (linger 0), open a new one and send the same request again (same ``id``, same
-``client``, so the server does not enrol a retried frame twice), at most ``retries`` more times; then
+``client``, so the server does not enroll a retried frame twice), at most ``retries`` more times; then
 raise ``TimeoutError``. A ``busy`` reply is retried the same way, after a short back-off. An error
 reply raises ``ServiceError`` with the server's stable ``code``.
 """
@@ -42,7 +42,7 @@ class Client:
     endpoint: the server's endpoint.
     timeout_ms: how long to wait for each reply.
     retries: extra attempts after a timeout (each on a fresh socket).
-    client_id: names this client in retried enrolments (default: a random one per Client).
+    client_id: names this client in retried enrollments (default: a random one per Client).
     curve: ``(server_public_key_file, client_secret_key_file)`` for a CURVE server.
     encoding: how frames are sent, ``"png"`` (smaller) or ``"raw"`` (no encode time).
     """

@@ -693,7 +693,7 @@ class DurableDB:
         request_key: str | None = None,
         structure: Structure | None = None,
     ) -> tuple[int, bool]:
-        """Enrol one [D] embedding of ``place`` (with an optional 4x4 camera-to-world ``pose``, a metadata
+        """Enroll one [D] embedding of ``place`` (with an optional 4x4 camera-to-world ``pose``, a metadata
         dict and the frame's scene ``structure``, ``Structure.of_graph(graph)``, which geometric verification
         checks queries against), durably: it is validated, journaled and fsynced, then added. Returns
         ``(entry_id, duplicate)``. The structure is journaled with the entry, so it survives a restart (journal

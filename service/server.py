@@ -11,12 +11,12 @@ it has said it is idle); onnxruntime and OpenCV release the GIL, so one slow req
 the others. The broker takes every message as it arrives: one over the limits is refused at once, the
 rest wait in a bounded queue (``busy`` beyond it), and requests of clients that left or whose
 ``deadline_ms`` passed are not worked on (``Server``). Every request is validated
-(``vpr.service.protocol``); a bad one gets an error reply and the server goes on. Enrolments and removals
+(``vpr.service.protocol``); a bad one gets an error reply and the server goes on. Enrollments and removals
 go through ``vpr.service.journal.DurableDB``: journaled and fsynced before the reply, replayed on start,
 compacted into ``places.npz`` by ``save`` and on SIGTERM/SIGINT.
 
 Without ``--db`` the server works on ``./places.npz``, copied from the shipped demo database the first
-time, so that enrolments are never written into the installed package.
+time, so that enrollments are never written into the installed package.
 
 A frame sent with labels is used as it is; a frame without them (RGB-D only) is segmented by the
 server's segmenter: the shipped one unless ``--segmenter`` names another (a user's own ONNX model plugs
@@ -27,7 +27,7 @@ Queries are verified geometrically against the matched entries' stored scene str
 (``vpr.runtime.recognizer``): the reply says whether the best match is ``verified`` (or why not), the
 recognised ``place``, the query's pose and a calibrated ``confidence``; a query may name a ``stream``
 (one robot's consecutive frames) for temporal consistency. ``--no-verify`` turns verification off (the
-embedding alone). Enrolments keep the frame's scene structure (journaled with the entry), so they are
+embedding alone). Enrollments keep the frame's scene structure (journaled with the entry), so they are
 verifiable after a restart and after ``save``.
 """
 
@@ -712,7 +712,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv[:1] == ["repair"]:
         return _repair(argv[1:])
     p = argparse.ArgumentParser(prog="vpr-serve", description="Serve place recognition over ZeroMQ (docs/protocol.md).")
-    p.add_argument("--db", type=Path, help="places.npz to serve and enrol into (default: ./places.npz from the demo)")
+    p.add_argument("--db", type=Path, help="places.npz to serve and enroll into (default: ./places.npz from the demo)")
     p.add_argument("--model", type=Path, help="ONNX model from vpr-export (default: the shipped model)")
     p.add_argument(
         "--segmenter", type=Path, help="ONNX segmenter for frames sent without labels (default: the shipped one)"

@@ -1,7 +1,7 @@
 """A contact sheet: one place under every condition (rows) and camera, as RGB / labels / depth.
 
 Works on any dataset the readers open; frames come through ``vpr.runtime.readers``, so what the sheet
-shows is what training and enrolment will read.
+shows is what training and enrollment will read.
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ def test_calibration_is_stored_and_used(tiny_model, tiny_world, tmp_path, capsys
     )
     frames = list(open_dataset(tiny_world).select(conditions={"day"}, cameras={"forward"}))
     for f in frames:
-        rec.enrol(f, f.meta.place)
+        rec.enroll(f, f.meta.place)
     confs = [rec.recognize(f).confidence for f in frames]
     assert all(0.0 <= c <= 1.0 for c in confs)
     # calibrating in place keeps the file a valid model

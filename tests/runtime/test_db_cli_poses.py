@@ -198,7 +198,7 @@ def test_a_recording_without_poses_is_refused(tmp_path: Path, capsys) -> None:
     out = tmp_path / "places.npz"
     assert build(rec, out) == 2
     err = capsys.readouterr().err
-    assert "none of the 6 frames has a place label or a pose; nothing to enrol" in err and not out.exists()
+    assert "none of the 6 frames has a place label or a pose; nothing to enroll" in err and not out.exists()
     assert build(rec, out, "--place-spacing", "0") == 2
     assert "--place-spacing must be a positive" in capsys.readouterr().err
     with pytest.raises(ValueError, match="place label or a pose"):

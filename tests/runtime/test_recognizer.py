@@ -22,7 +22,7 @@ def frames(tiny_world):
 def test_each_enrolled_frame_finds_itself_first(tiny_model, frames):
     emb = Embedder(tiny_model)
     rec = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), k=3, verify=None)  # the embedding's order
-    ids = [rec.enrol(f, f.meta.place, {"index": i}) for i, f in enumerate(frames[:10])]
+    ids = [rec.enroll(f, f.meta.place, {"index": i}) for i, f in enumerate(frames[:10])]
     assert ids == list(range(10)) and len(rec.db) == 10
     for i, f in enumerate(frames[:10]):
         r = rec.recognize(f)
@@ -56,7 +56,7 @@ def test_a_database_of_another_model_is_refused_by_name(tiny_model):
 def test_frames_without_labels_are_refused(tiny_model, frames):
     emb = Embedder(tiny_model)
     rec = Recognizer(emb, PlaceDB(emb.dim, emb.model_id))
-    rec.enrol(frames[0], 0)
+    rec.enroll(frames[0], 0)
     with pytest.raises(ValueError, match="no semantic labels"):
         rec.recognize(replace(frames[0], labels=None))
     with pytest.raises(ValueError, match="expected a Frame"):
@@ -88,7 +88,7 @@ def test_labels_come_from_the_frame_or_the_segmenter(tiny_model, tiny_segmenter,
     only = Recognizer(emb, PlaceDB(emb.dim, emb.model_id), segmenter=seg, labels="frame")
     with pytest.raises(ValueError, match="labels must come with the frame"):
         only.labels(bare)
-    auto.enrol(bare, bare.meta.place)
+    auto.enroll(bare, bare.meta.place)
     r = auto.recognize(bare)
     assert r.labels_from == "segmenter" and r.to_json()["labels_from"] == "segmenter"
     assert r.matches[0].similarity == pytest.approx(1.0, abs=1e-4)
@@ -108,7 +108,7 @@ def test_bad_label_sources_are_named(tiny_model):
 def _db_of(rec: Recognizer, frames, structure: bool = True) -> None:
     for f in frames:
         if structure:
-            rec.enrol(f, f.meta.place)
+            rec.enroll(f, f.meta.place)
         else:
             e, _, _, _ = rec.embed(f)
             rec.db.add(e[None], [f.meta.place], f.pose[None])
@@ -195,7 +195,7 @@ def test_streams_agree_along_a_traversal_and_bad_names_are_refused_first(tiny_mo
 def test_unsure_answers_look_further_and_long_lists_come_back_unchecked(tiny_model, frames):
     emb = Embedder(tiny_model)
     db = PlaceDB(emb.dim, emb.model_id)
-    Recognizer(emb, db).enrol(frames[0], 0)
+    Recognizer(emb, db).enroll(frames[0], 0)
     rec = Recognizer(emb, db, k=3, verify_k=1, expand_k=2)
     _db_of(rec, [f for f in frames if f.meta.condition == "day"][1:6])
     night = next(f for f in frames if f.meta.condition == "night")

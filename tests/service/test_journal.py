@@ -48,7 +48,7 @@ def pose_of(i: int) -> np.ndarray:
 
 
 def enroll_some(ddb: DurableDB, n: int, seed: int = 0, start: int = 0) -> list[int]:
-    """Enrol ``n`` unit vectors (place ``i // 2``, a pose on every third, metadata ``{"frame": i}``)."""
+    """Enroll ``n`` unit vectors (place ``i // 2``, a pose on every third, metadata ``{"frame": i}``)."""
     ids = []
     for j, v in enumerate(unit_vectors(n, seed)):
         i = start + j
@@ -632,7 +632,7 @@ def test_an_enrolled_structure_survives_replay_and_compaction(db_path: Path) -> 
 
 
 def test_an_old_enroll_record_without_structure_still_replays(db_path: Path) -> None:
-    """Journals written before enrolments kept their structure: the entry comes back without one."""
+    """Journals written before enrollments kept their structure: the entry comes back without one."""
     v = unit_vectors(2)
     old = {"op": "enroll", "model_id": MODEL, "entry_id": 0, "place": 3, "metadata": {"old": True}}
     old["request_key"] = "c:1"
