@@ -41,6 +41,8 @@ from vpr.runtime.frame import Frame, FrameMeta, Intrinsics
 from vpr.runtime.readers.base import bgr_to_rgb, depth_to_metres
 
 PROTOCOL_VERSION = 1
+#: Where ``vpr-serve`` binds and ``vpr-query`` connects unless told otherwise.
+DEFAULT_BIND = "tcp://127.0.0.1:5555"
 
 OPS = ("ping", "info", "query", "enroll", "remove", "save", "stats")
 #: The ops that carry a frame (binary frames, ``intrinsics`` and ``arrays``); every other op takes none.

@@ -43,8 +43,8 @@ from vpr.runtime.frame import Frame
 from vpr.runtime.metrics import PoseTolerance, pose_distances
 from vpr.runtime.readers import Dataset, open_dataset, reader_kwargs
 from vpr.runtime.readers.cli import _values, add_reader_arguments, reader_options
+from vpr.service import protocol as P
 from vpr.service.client import Client, ServiceError
-from vpr.service.server import DEFAULT_BIND
 
 
 def _read(path: Path, flags: int, what: str) -> np.ndarray:
@@ -75,7 +75,7 @@ def _files(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray, np.ndarray
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="vpr-query", description="Query a running vpr-serve with frames.")
     p.add_argument("dataset", type=Path, nargs="?", help="a dataset folder: send every (filtered) frame")
-    p.add_argument("--connect", default=DEFAULT_BIND, help="the server's endpoint")
+    p.add_argument("--connect", default=P.DEFAULT_BIND, help="the server's endpoint")
     for flag in ("--condition", "--camera", "--sequence"):
         p.add_argument(flag, action="append", metavar="A,B", help=f"dataset filter ({flag[2:]}s, comma-separated)")
     p.add_argument("--rgb", type=Path, help="one frame: colour image file")

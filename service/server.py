@@ -65,7 +65,7 @@ from vpr.service import protocol as P
 from vpr.service.journal import DurableDB, repair_journal
 
 log = logging.getLogger("vpr.service")
-DEFAULT_BIND = "tcp://127.0.0.1:5555"
+DEFAULT_BIND = P.DEFAULT_BIND
 #: The ``busy`` message of a request that arrives or waits while the server stops.
 SHUTTING_DOWN = "the server is shutting down; retry later"
 #: The verification, localisation and confidence fields of a query reply, as ``Recognition.to_json`` has

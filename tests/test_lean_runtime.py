@@ -101,7 +101,7 @@ print(json.dumps({"best": best, "sources": sorted(sources), "entries": len(rec.d
 """
 
 
-def test_a_torch_free_runtime_enrols_and_recognises_rgbd_only_frames(
+def test_a_torch_free_runtime_enrolls_and_recognises_rgbd_only_frames(
     tiny_rgbd_world, tiny_model, tiny_segmenter, tmp_path
 ):
     args = [str(tiny_rgbd_world), str(tiny_model), str(tiny_segmenter), str(tmp_path / "places.npz")]
@@ -113,3 +113,10 @@ def test_a_torch_free_runtime_enrols_and_recognises_rgbd_only_frames(
     assert report["torch"] is False and report["entries"] == 32 and report["sources"] == ["segmenter"]
     # every frame, segmented again at query time, finds its own entry's embedding (or an equal one)
     assert min(report["best"]) > 0.9999
+
+
+def test_the_client_side_does_not_import_the_server():
+    probe = "import sys, vpr.service.query_cli, vpr.service.client; print('vpr.service.server' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, check=False)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"  # vpr-query and the Client load the protocol, not the server
