@@ -37,7 +37,7 @@ from vpr.runtime.embedder import Embedder
 from vpr.runtime.metrics import fit_logistic
 from vpr.runtime.placedb import PlaceDB
 from vpr.runtime.readers import Dataset, open_dataset, open_frames
-from vpr.runtime.readers.cli import _values
+from vpr.runtime.readers.cli import comma_values
 from vpr.runtime.recognizer import LABEL_SOURCES, Recognizer
 from vpr.runtime.verify import VERIFY_PRESETS, VerifyConfig
 
@@ -199,11 +199,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.model,
             args.dataset,
             args.out,
-            map_conditions=_values(args.map_condition) or ["dawn"],
-            map_cameras=_values(args.map_camera) or ["forward"],
-            map_sequences=_values(args.map_sequence),
-            query_conditions=_values(args.query_condition),
-            query_cameras=_values(args.query_camera),
+            map_conditions=comma_values(args.map_condition) or ["dawn"],
+            map_cameras=comma_values(args.map_camera) or ["forward"],
+            map_sequences=comma_values(args.map_sequence),
+            query_conditions=comma_values(args.query_condition),
+            query_cameras=comma_values(args.query_camera),
             labels=args.labels,
             segmenter=args.segmenter,
             class_map=args.class_map,

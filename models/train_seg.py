@@ -48,7 +48,7 @@ from vpr.runtime import code_version
 from vpr.runtime.classes import CLASS_IDS, CLASS_NAMES, NUM_CLASSES, colorize
 from vpr.runtime.frame import Frame
 from vpr.runtime.readers import Dataset, open_frames
-from vpr.runtime.readers.cli import _values
+from vpr.runtime.readers.cli import comma_values
 
 PROG = "vpr-train-seg"
 CHECKPOINT_KIND = "segmenter"
@@ -1172,7 +1172,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             crop_width=args.crop[0],
             crop_height=args.crop[1],
             seed=args.seed,
-            val_sequences=tuple(_values(args.val_sequences) or ()),
+            val_sequences=tuple(comma_values(args.val_sequences) or ()),
             val_fraction=args.val_fraction,
             val_frames=args.val_frames,
             eval_every=args.eval_every,
@@ -1190,9 +1190,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.dataset,
             args.out,
             cfg,
-            conditions=_values(args.condition),
-            cameras=_values(args.camera),
-            sequences=_values(args.sequence),
+            conditions=comma_values(args.condition),
+            cameras=comma_values(args.camera),
+            sequences=comma_values(args.sequence),
             progress=not args.quiet,
             every=args.every,
         )

@@ -56,7 +56,7 @@ from vpr.runtime.frame import Frame
 from vpr.runtime.metrics import PoseTolerance, PRCurve, pose_distances, pr_curve
 from vpr.runtime.placedb import DTYPES, PlaceDB
 from vpr.runtime.readers import Dataset, open_dataset, open_frames
-from vpr.runtime.readers.cli import _values, add_reader_arguments, with_reader_options
+from vpr.runtime.readers.cli import add_reader_arguments, comma_values, with_reader_options
 from vpr.runtime.recognizer import LABEL_SOURCES, STAGES, Recognizer
 from vpr.runtime.segmenter import Segmenter
 
@@ -467,9 +467,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 with_reader_options(args.dataset, args),
                 args.out,
                 args.model,
-                _values(args.condition),
-                _values(args.camera),
-                _values(args.sequence),
+                comma_values(args.condition),
+                comma_values(args.camera),
+                comma_values(args.sequence),
                 args.dtype,
                 args.append,
                 args.force,
@@ -494,9 +494,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 with_reader_options(args.dataset, args),
                 args.db,
                 args.model,
-                _values(args.condition),
-                _values(args.camera),
-                _values(args.sequence),
+                comma_values(args.condition),
+                comma_values(args.camera),
+                comma_values(args.sequence),
                 progress=not args.quiet,
                 labels=args.labels,
                 segmenter=args.segmenter,

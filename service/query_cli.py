@@ -42,7 +42,7 @@ from vpr.runtime.db_cli import TRUTHS, resolve_truth
 from vpr.runtime.frame import Frame
 from vpr.runtime.metrics import PoseTolerance, pose_distances
 from vpr.runtime.readers import Dataset, open_dataset, reader_kwargs
-from vpr.runtime.readers.cli import _values, add_reader_arguments, reader_options
+from vpr.runtime.readers.cli import add_reader_arguments, comma_values, reader_options
 from vpr.service import protocol as P
 from vpr.service.client import Client, ServiceError
 
@@ -217,7 +217,7 @@ def _dataset(c: Client, args: argparse.Namespace) -> int:
     # --viz finds the matched map frames in all of it; --intrinsics and --sync-ms go to a reader that takes them
     whole = open_dataset(args.dataset, **reader_kwargs(args.dataset, reader_options(args)))
     ds = whole
-    cond, cam, seq = _values(args.condition), _values(args.camera), _values(args.sequence)
+    cond, cam, seq = comma_values(args.condition), comma_values(args.camera), comma_values(args.sequence)
     if cond is not None or cam is not None or seq is not None:
         ds = ds.select(conditions=cond, cameras=cam, sequences=seq)
     tolerance = PoseTolerance(args.tolerance_m, args.tolerance_deg)

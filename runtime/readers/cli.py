@@ -45,7 +45,7 @@ from vpr.runtime.readers.tum import DEPTH_UNITS_PER_METRE, WRITE_RATE_HZ, WRITE_
 PROG = "vpr-data"
 
 
-def _values(option: list[str] | None) -> list[str] | None:
+def comma_values(option: list[str] | None) -> list[str] | None:
     """``--camera a,b --camera c`` -> ``["a", "b", "c"]``; ``None`` when the option is absent."""
     if option is None:
         return None
@@ -198,7 +198,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        conditions, cameras, sequences = _values(args.condition), _values(args.camera), _values(args.sequence)
+        conditions, cameras, sequences = (comma_values(v) for v in (args.condition, args.camera, args.sequence))
         if args.command == "info":
             ds = open_dataset(args.path, **reader_kwargs(args.path, reader_options(args)))
             if conditions is not None or cameras is not None or sequences is not None:
