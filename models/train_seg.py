@@ -48,7 +48,7 @@ from vpr.runtime import code_version
 from vpr.runtime.classes import CLASS_IDS, CLASS_NAMES, NUM_CLASSES, colorize
 from vpr.runtime.frame import Frame
 from vpr.runtime.readers import Dataset, open_frames
-from vpr.runtime.readers.cli import comma_values
+from vpr.runtime.readers.cli import add_filter_arguments, comma_values, filter_values
 
 PROG = "vpr-train-seg"
 CHECKPOINT_KIND = "segmenter"
@@ -1144,14 +1144,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-void", action="store_true", help="train and score class 0 (void) like any other class")
     p.add_argument("--no-class-weights", action="store_true", help="plain cross-entropy (no frequency weights)")
     p.add_argument("--no-augment", action="store_true", help="crops only: no scaling, mirroring or appearance change")
-    for flag, what in (("--condition", "conditions"), ("--camera", "cameras"), ("--sequence", "sequences")):
-        p.add_argument(
-            flag,
-            action="append",
-            metavar="A,B",
-            help=f"train on these {what} only (comma-separated, may be repeated); an unknown value is an error "
-            f"listing the {what} the dataset has",
-        )
+    add_filter_arguments(p, lead="train on these")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
 
@@ -1190,9 +1183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.dataset,
             args.out,
             cfg,
-            conditions=comma_values(args.condition),
-            cameras=comma_values(args.camera),
-            sequences=comma_values(args.sequence),
+            *filter_values(args),
             progress=not args.quiet,
             every=args.every,
         )

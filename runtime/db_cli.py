@@ -56,7 +56,7 @@ from vpr.runtime.frame import Frame
 from vpr.runtime.metrics import PoseTolerance, PRCurve, pose_distances, pr_curve
 from vpr.runtime.placedb import DTYPES, PlaceDB
 from vpr.runtime.readers import Dataset, open_dataset, open_frames
-from vpr.runtime.readers.cli import add_reader_arguments, comma_values, with_reader_options
+from vpr.runtime.readers.cli import add_filter_arguments, add_reader_arguments, filter_values, with_reader_options
 from vpr.runtime.recognizer import LABEL_SOURCES, STAGES, Recognizer
 from vpr.runtime.segmenter import Segmenter
 
@@ -383,8 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def filters(sp: argparse.ArgumentParser) -> None:
-        for flag, what in (("--condition", "conditions"), ("--camera", "cameras"), ("--sequence", "sequences")):
-            sp.add_argument(flag, action="append", metavar="A,B", help=f"only these {what} (comma-separated)")
+        add_filter_arguments(sp)
         add_reader_arguments(sp)  # --intrinsics, --sync-ms: for the formats that take them (a TUM folder)
 
     def model(sp: argparse.ArgumentParser) -> None:
@@ -467,9 +466,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 with_reader_options(args.dataset, args),
                 args.out,
                 args.model,
-                comma_values(args.condition),
-                comma_values(args.camera),
-                comma_values(args.sequence),
+                *filter_values(args),
                 args.dtype,
                 args.append,
                 args.force,
@@ -494,9 +491,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 with_reader_options(args.dataset, args),
                 args.db,
                 args.model,
-                comma_values(args.condition),
-                comma_values(args.camera),
-                comma_values(args.sequence),
+                *filter_values(args),
                 progress=not args.quiet,
                 labels=args.labels,
                 segmenter=args.segmenter,

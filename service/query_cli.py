@@ -42,7 +42,7 @@ from vpr.runtime.db_cli import TRUTHS, resolve_truth
 from vpr.runtime.frame import Frame
 from vpr.runtime.metrics import PoseTolerance, pose_distances
 from vpr.runtime.readers import Dataset, open_dataset, reader_kwargs
-from vpr.runtime.readers.cli import add_reader_arguments, comma_values, reader_options
+from vpr.runtime.readers.cli import add_filter_arguments, add_reader_arguments, filter_values, reader_options
 from vpr.service import protocol as P
 from vpr.service.client import Client, ServiceError
 
@@ -76,8 +76,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="vpr-query", description="Query a running vpr-serve with frames.")
     p.add_argument("dataset", type=Path, nargs="?", help="a dataset folder: send every (filtered) frame")
     p.add_argument("--connect", default=P.DEFAULT_BIND, help="the server's endpoint")
-    for flag in ("--condition", "--camera", "--sequence"):
-        p.add_argument(flag, action="append", metavar="A,B", help=f"dataset filter ({flag[2:]}s, comma-separated)")
+    add_filter_arguments(p, lead="send frames of these")
     p.add_argument("--rgb", type=Path, help="one frame: colour image file")
     p.add_argument("--depth", type=Path, help="one frame: 16-bit depth PNG, millimetres")
     p.add_argument("--labels", type=Path, help="one frame: 8-bit label PNG")
@@ -217,7 +216,7 @@ def _dataset(c: Client, args: argparse.Namespace) -> int:
     # --viz finds the matched map frames in all of it; --intrinsics and --sync-ms go to a reader that takes them
     whole = open_dataset(args.dataset, **reader_kwargs(args.dataset, reader_options(args)))
     ds = whole
-    cond, cam, seq = comma_values(args.condition), comma_values(args.camera), comma_values(args.sequence)
+    cond, cam, seq = filter_values(args)
     if cond is not None or cam is not None or seq is not None:
         ds = ds.select(conditions=cond, cameras=cam, sequences=seq)
     tolerance = PoseTolerance(args.tolerance_m, args.tolerance_deg)

@@ -52,6 +52,28 @@ def comma_values(option: list[str] | None) -> list[str] | None:
     return [v.strip() for item in option for v in item.split(",") if v.strip()]
 
 
+#: The dataset filters every command that reads a dataset takes (``add_filter_arguments``).
+FILTERS = (("--condition", "conditions"), ("--camera", "cameras"), ("--sequence", "sequences"))
+
+
+def add_filter_arguments(parser: argparse.ArgumentParser, lead: str = "only these") -> None:
+    """Add ``--condition``, ``--camera`` and ``--sequence`` (``FILTERS``: comma-separated, repeatable);
+    ``filter_values`` reads them. ``lead`` begins each help text (``"train on these"``)."""
+    for flag, what in FILTERS:
+        parser.add_argument(
+            flag,
+            action="append",
+            metavar="A,B",
+            help=f"{lead} {what} (comma-separated, may be repeated); an unknown value is an error listing the "
+            f"{what} the dataset has",
+        )
+
+
+def filter_values(args: argparse.Namespace) -> tuple[list[str] | None, list[str] | None, list[str] | None]:
+    """The conditions, cameras and sequences ``add_filter_arguments``' options name (None: not given)."""
+    return comma_values(args.condition), comma_values(args.camera), comma_values(args.sequence)
+
+
 def add_reader_arguments(parser: argparse.ArgumentParser, exclude: Collection[str] = ()) -> None:
     """Add the reader options (``READER_OPTIONS``: ``--intrinsics``, ``--sync-ms``, the ROS bag topic and
     frame flags, ``--every``) to ``parser``, but
@@ -120,14 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="--to tum: depth PNG units per metre (TUM's 5000 holds 13.1 m; 1000, millimetres, holds 65.5 m)",
     )
     for sp in (info, convert):
-        for flag, what in (("--condition", "conditions"), ("--camera", "cameras"), ("--sequence", "sequences")):
-            sp.add_argument(
-                flag,
-                action="append",
-                metavar="A,B",
-                help=f"only these {what} (comma-separated, may be repeated); an unknown value is an error "
-                f"listing the {what} the dataset has",
-            )
+        add_filter_arguments(sp)
         add_reader_arguments(sp)
     return parser
 
@@ -198,7 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        conditions, cameras, sequences = (comma_values(v) for v in (args.condition, args.camera, args.sequence))
+        conditions, cameras, sequences = filter_values(args)
         if args.command == "info":
             ds = open_dataset(args.path, **reader_kwargs(args.path, reader_options(args)))
             if conditions is not None or cameras is not None or sequences is not None:
