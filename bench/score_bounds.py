@@ -28,6 +28,7 @@ def main() -> None:
     from vpr.export import exporter as ex
     from vpr.models.data import PaddedSet
     from vpr.models.evaluate import gsap_score_stats, load_checkpoint
+    from vpr.runtime.embedder import open_session
 
     lines = [
         "| checkpoint | scores | max s_i | p99 s_i | int8 cosine min | p1 | mean |",
@@ -44,8 +45,8 @@ def main() -> None:
             wrapped = ex._Exported(net, False).eval()
             ex._torch_export(wrapped, fp32, meta["kmax"], net.config.in_channels, ex.ExportConfig())
             ex._quantize(fp32, int8)
-            a = ex._run_ort(ex._session(int8), real)
-            b = ex._run_ort(ex._session(fp32), real)
+            a = ex._run_ort(open_session(int8, threads=1), real)
+            b = ex._run_ort(open_session(fp32, threads=1), real)
         cos = np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
         lines.append(
             f"| {ckpt.parent.name} | {net.config.gsap_scores} | {stats['gsap_score_max']:.3g} | "

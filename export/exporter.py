@@ -42,7 +42,7 @@ import torch
 from torch import nn
 
 from vpr.runtime import code_version
-from vpr.runtime.embedder import METADATA_KEY, MODEL_FORMAT, MODEL_FORMAT_VERSION
+from vpr.runtime.embedder import METADATA_KEY, MODEL_FORMAT, MODEL_FORMAT_VERSION, open_session
 from vpr.runtime.metrics import fit_match_calibration
 
 INPUT_NAMES = ("features", "mask", "adjacency")
@@ -115,15 +115,6 @@ def parity_graphs(kmax: int, in_channels: int, seed: int = 0) -> dict[str, np.nd
         a = a | a.T
         adj[b, :n, :n] = a
     return {"features": feats, "mask": mask, "adjacency": adj}
-
-
-def _session(path: Path):
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    opts.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
 def _run_ort(sess, inputs: dict[str, np.ndarray], batch: int = 64) -> np.ndarray:
@@ -243,7 +234,7 @@ def export_model(
         onnx.checker.check_model(onnx.load(str(raw)))
         synthetic = parity_graphs(kmax, in_ch, cfg.parity_seed)
         ref = _run_torch(net, synthetic)
-        fp32 = _session(raw)
+        fp32 = open_session(raw, threads=1)
         got = _run_ort(fp32, synthetic)
         parity = float(np.abs(got - ref).max())
         parity_real = None
@@ -259,7 +250,7 @@ def export_model(
         if cfg.int8:
             final = Path(tmp_dir) / "int8.onnx"
             _quantize(raw, final)
-            q = _session(final)
+            q = open_session(final, threads=1)
             cos = []
             for inputs in [synthetic] + ([real] if real is not None else []):
                 a, b = _run_ort(q, inputs), _run_ort(fp32, inputs)

@@ -37,10 +37,11 @@ import cv2
 import numpy as np
 import torch
 
-from vpr.export.exporter import _quiet, _session, model_id, write_metadata
+from vpr.export.exporter import _quiet, model_id, write_metadata
 from vpr.models.segnet import SegNet
 from vpr.models.train_seg import CHECKPOINT_KIND, load_segmenter, normalise
 from vpr.runtime import code_version
+from vpr.runtime.embedder import open_session
 from vpr.runtime.segmenter import SEGMENTER_FORMAT, SEGMENTER_FORMAT_VERSION
 
 INPUT_NAME = "image"
@@ -193,7 +194,7 @@ def export_segmenter(
         frames = parity_frames(norm, cfg.parity_frames, cfg.parity_seed)
         with torch.no_grad():
             ref = net(torch.from_numpy(frames)).numpy()
-        got = _session(raw).run([OUTPUT_NAME], {INPUT_NAME: frames})[0]
+        got = open_session(raw, threads=1).run([OUTPUT_NAME], {INPUT_NAME: frames})[0]
         if got.shape != ref.shape:
             raise ValueError(f"export check failed: onnxruntime gave logits {got.shape}, torch {ref.shape}")
         parity = float(np.abs(got - ref).max())

@@ -24,7 +24,7 @@ from vpr.export.segmenter import (  # noqa: E402
 )
 from vpr.models.train_seg import SegTrainConfig, load_segmenter, normalise, train_segmenter  # noqa: E402
 from vpr.runtime.classes import CLASS_NAMES, NUM_CLASSES  # noqa: E402
-from vpr.runtime.embedder import METADATA_KEY  # noqa: E402
+from vpr.runtime.embedder import METADATA_KEY, open_session  # noqa: E402
 from vpr.runtime.readers import open_dataset  # noqa: E402
 
 TOP_KEYS = {
@@ -65,12 +65,6 @@ def _metadata(path) -> dict:
     return meta
 
 
-def _session(path, threads: int = 1):
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-
-
 def test_metadata_has_the_documented_shape(exported):
     ckpt_path, out, report = exported
     net, ckpt = load_segmenter(ckpt_path)
@@ -102,7 +96,7 @@ def test_onnx_matches_torch_on_real_frames_with_a_dynamic_batch(exported, tiny_w
     assert dims[0].dim_param and [d.dim_value for d in dims[1:]] == [4, 240, 320]
     ds = open_dataset(tiny_world)
     x = np.stack([normalise(ds[i].rgb, ds[i].depth, ckpt["input"]) for i in (0, 9, 20)])
-    sess = _session(out)
+    sess = open_session(out, threads=1)
     got = sess.run(["logits"], {"image": x})[0]
     with torch.no_grad():
         ref = net(torch.from_numpy(x)).numpy()
