@@ -1,14 +1,46 @@
-"""Shared test helpers: where the shared/ folder (the real SYNTHIA frame) is."""
+"""Shared test helpers: where the shared/ folder (the real SYNTHIA frame) is, the tiny worlds and models,
+and a fresh interpreter in which torch cannot be imported (``without_torch``)."""
 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SYNTHIA_LABELS = "SYNTHIA-SEQS-05-SPRING/GT/LABELS/Stereo_Left/Omni_F/000000.png"
+
+
+#: Python source that makes every import of torch fail; ``without_torch`` runs it before a probe.
+BLOCK_TORCH = """
+import sys
+
+class _BlockTorch:
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ImportError("torch is blocked: the lean runtime must not import it")
+        return None
+
+sys.meta_path.insert(0, _BlockTorch())
+"""
+
+
+@pytest.fixture
+def without_torch():
+    """``run(code, *args, timeout=300)``: run Python ``code`` (``sys.argv[1:]`` = ``args``) in a fresh
+    interpreter where importing torch raises ImportError; asserts it exits 0 and returns its last line of
+    output."""
+
+    def run(code: str, *args: object, timeout: float = 300) -> str:
+        argv = [sys.executable, "-c", BLOCK_TORCH + code, *map(str, args)]
+        out = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, check=False)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.strip().splitlines()[-1]
+
+    return run
 
 
 def shared_dir() -> Path:

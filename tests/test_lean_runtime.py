@@ -9,13 +9,6 @@ ALLOWED = {"numpy", "cv2", "onnxruntime", "zmq", "tqdm", "vpr"}
 PROBE = r"""
 import importlib, json, pkgutil, sys
 
-class BlockTorch:
-    def find_spec(self, name, path=None, target=None):
-        if name == "torch" or name.startswith("torch."):
-            raise ImportError("torch is blocked: the lean runtime must not import it")
-        return None
-
-sys.meta_path.insert(0, BlockTorch())
 before = set(sys.modules)
 import vpr.runtime, vpr.service
 names = []
@@ -31,10 +24,8 @@ print(json.dumps({"modules": names, "third_party": third, "torch": "torch" in sy
 """
 
 
-def test_runtime_and_service_never_import_torch():
-    out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, timeout=120, check=False)
-    assert out.returncode == 0, out.stderr
-    report = json.loads(out.stdout.strip().splitlines()[-1])
+def test_runtime_and_service_never_import_torch(without_torch):
+    report = json.loads(without_torch(PROBE, timeout=120))
     assert report["torch"] is False
     assert "vpr.runtime.readers.synthia" in report["modules"]  # the walk really imported the runtime
     extra = set(report["third_party"]) - ALLOWED
@@ -43,9 +34,6 @@ def test_runtime_and_service_never_import_torch():
 
 E2E = r"""
 import json, sys
-sys.meta_path.insert(0, type("BlockTorch", (), {"find_spec": staticmethod(
-    lambda name, path=None, target=None: (_ for _ in ()).throw(ImportError("torch is blocked"))
-    if name == "torch" or name.startswith("torch.") else None)})())
 from vpr.runtime.db_cli import build_db
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.placedb import PlaceDB
@@ -63,25 +51,16 @@ print(json.dumps({"ranks": ranks, "entries": len(rec.db), "torch": "torch" in sy
 """
 
 
-def test_a_torch_free_runtime_builds_a_db_and_finds_every_frames_place_first(tiny_world, tiny_model, tmp_path):
-    out = subprocess.run(
-        [sys.executable, "-c", E2E, str(tiny_world), str(tiny_model), str(tmp_path / "places.npz")],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-    assert out.returncode == 0, out.stderr
-    report = json.loads(out.stdout.strip().splitlines()[-1])
+def test_a_torch_free_runtime_builds_a_db_and_finds_every_frames_place_first(
+    tiny_world, tiny_model, tmp_path, without_torch
+):
+    report = json.loads(without_torch(E2E, tiny_world, tiny_model, tmp_path / "places.npz"))
     assert report["torch"] is False and report["entries"] == 32
     assert report["ranks"] == [1] * 32
 
 
 E2E_RGBD = r"""
 import json, sys
-sys.meta_path.insert(0, type("BlockTorch", (), {"find_spec": staticmethod(
-    lambda name, path=None, target=None: (_ for _ in ()).throw(ImportError("torch is blocked"))
-    if name == "torch" or name.startswith("torch.") else None)})())
 from vpr.runtime.db_cli import build_db
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.placedb import PlaceDB
@@ -102,14 +81,10 @@ print(json.dumps({"best": best, "sources": sorted(sources), "entries": len(rec.d
 
 
 def test_a_torch_free_runtime_enrolls_and_recognises_rgbd_only_frames(
-    tiny_rgbd_world, tiny_model, tiny_segmenter, tmp_path
+    tiny_rgbd_world, tiny_model, tiny_segmenter, tmp_path, without_torch
 ):
-    args = [str(tiny_rgbd_world), str(tiny_model), str(tiny_segmenter), str(tmp_path / "places.npz")]
-    out = subprocess.run(
-        [sys.executable, "-c", E2E_RGBD, *args], capture_output=True, text=True, timeout=300, check=False
-    )
-    assert out.returncode == 0, out.stderr
-    report = json.loads(out.stdout.strip().splitlines()[-1])
+    args = (tiny_rgbd_world, tiny_model, tiny_segmenter, tmp_path / "places.npz")
+    report = json.loads(without_torch(E2E_RGBD, *args))
     assert report["torch"] is False and report["entries"] == 32 and report["sources"] == ["segmenter"]
     # every frame, segmented again at query time, finds its own entry's embedding (or an equal one)
     assert min(report["best"]) > 0.9999

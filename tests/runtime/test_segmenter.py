@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -649,14 +647,6 @@ def test_bad_frames_are_refused(tmp_path, rng):
 
 BLOCKED = r"""
 import sys
-
-class BlockTorch:
-    def find_spec(self, name, path=None, target=None):
-        if name == "torch" or name.startswith("torch."):
-            raise ImportError("torch is blocked: the lean runtime must not import it")
-        return None
-
-sys.meta_path.insert(0, BlockTorch())
 import numpy as np
 from vpr.runtime.segmenter import Segmenter
 seg = Segmenter(sys.argv[1])
@@ -665,13 +655,9 @@ print(labels.shape, "torch" in sys.modules)
 """
 
 
-def test_the_segmenter_runs_without_torch(tmp_path):
+def test_the_segmenter_runs_without_torch(tmp_path, without_torch):
     model = make_model(tmp_path / "m.onnx", np.eye(3), metadata=our_metadata([ROAD, CAR, BUILDING]))
-    out = subprocess.run(
-        [sys.executable, "-c", BLOCKED, str(model)], capture_output=True, text=True, timeout=120, check=False
-    )
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip().splitlines()[-1] == "(24, 32) False"
+    assert without_torch(BLOCKED, model, timeout=120) == "(24, 32) False"
 
 
 def test_the_training_sides_normalise_is_ours(tmp_path, rng):
