@@ -4,7 +4,7 @@ without label images.
     python -m vpr.export.segmenter runs/seg/checkpoint.pt --out segmenter.onnx [--json]
 
 (``vpr-export`` hands a checkpoint whose ``kind`` is ``"segmenter"`` to ``main`` here.) The model takes
-``image [B, C, H, W]`` float32, the frame as ``vpr.models.train_seg.normalise`` prepares it, with a
+``image [B, C, H, W]`` float32, the frame as ``vpr.models.train_seg.network_input`` prepares it, with a
 dynamic batch and the checkpoint's fixed ``H`` and ``W``, and gives ``logits [B, K, H, W]`` float32;
 channel ``k`` scores our class id ``classes[k]``. Exported with ``torch.onnx.export(dynamo=True)``,
 opset 18.
@@ -12,7 +12,7 @@ opset 18.
 The file's metadata holds one JSON document under the key ``graphvpr`` (``METADATA_KEY``, as for the
 embedder) with ``format == "graphvpr-segmenter"``: the model id (a hash of the weights), the code
 version, the input (name, layout, size, channels, ``scale``, ``mean``, ``std``, ``max_depth``: all that
-``normalise`` needs), the output, the class ids and names of the output channels, the checkpoint's
+``network_input`` needs), the output, the class ids and names of the output channels, the checkpoint's
 metrics and the export's own checks.
 
 At export, ``onnx.checker`` and a parity check of torch against onnxruntime on seeded random frames:
@@ -39,7 +39,7 @@ import torch
 
 from vpr.export.exporter import _quiet, model_id, write_metadata
 from vpr.models.segnet import SegNet
-from vpr.models.train_seg import CHECKPOINT_KIND, load_segmenter, normalise
+from vpr.models.train_seg import CHECKPOINT_KIND, load_segmenter, network_input
 from vpr.runtime import code_version
 from vpr.runtime.embedder import open_session
 from vpr.runtime.segmenter import SEGMENTER_FORMAT, SEGMENTER_FORMAT_VERSION
@@ -111,7 +111,7 @@ def parity_frames(norm: Mapping[str, Any], count: int, seed: int = 0) -> np.ndar
             coarse_d = rng.uniform(0.5, 60.0, (max(h // 16, 1), max(w // 16, 1))).astype(np.float32)
             depth = cv2.resize(coarse_d, (w, h), interpolation=cv2.INTER_LINEAR)
             depth[rng.random((h, w)) < 0.05] = np.nan
-        out.append(normalise(rgb, depth, norm))
+        out.append(network_input(rgb, depth, norm))
     return np.stack(out)
 
 

@@ -9,8 +9,8 @@ and returns the checkpoint's path. Its steps are functions of their own:
 
 - ``load_frames``: every frame into memory once (rgb and labels uint8, depth uint16 millimetres);
 - ``validation_split``: whole sequences (one traversal seen by one camera) held out;
-- ``input_statistics`` and ``normalise``: the input transform, stored in the checkpoint; the runtime
-  re-implements ``normalise`` from the checkpoint's (and the ONNX file's) ``input`` metadata;
+- ``input_statistics`` and ``network_input``: the input transform, stored in the checkpoint; the runtime
+  re-implements ``network_input`` from the checkpoint's (and the ONNX file's) ``input`` metadata;
 - ``class_weights``: inverse-square-root frequency weights of the cross-entropy;
 - ``augment``: crop, scale, flip and appearance change (colour jitter, strong darkening, fog from
   depth, noise, blur), so that the segmenter holds up at night and in fog;
@@ -55,7 +55,7 @@ CHECKPOINT_KIND = "segmenter"
 CHECKPOINT_FORMAT_VERSION = 1
 #: Input modes: the channels the network sees.
 INPUTS: dict[str, tuple[str, ...]] = {"rgb": ("r", "g", "b"), "rgbd": ("r", "g", "b", "depth")}
-#: Depth is clipped to this many metres and divided by it before its mean and std (``normalise``).
+#: Depth is clipped to this many metres and divided by it before its mean and std (``network_input``).
 MAX_DEPTH = 50.0
 RGB_SCALE = 1.0 / 255.0
 #: Target value of pixels left out of the loss.
@@ -220,7 +220,7 @@ class SegTrainConfig:
 
 
 # ======================================================================== input transform
-def normalise(rgb: np.ndarray, depth: np.ndarray | None, norm: Mapping[str, Any]) -> np.ndarray:
+def network_input(rgb: np.ndarray, depth: np.ndarray | None, norm: Mapping[str, Any]) -> np.ndarray:
     """One frame as the network's input: float32 ``[C, H, W]``.
 
     ``norm`` is the checkpoint's ``input`` record (``channels``, ``mean``, ``std``, ``scale``,
@@ -270,7 +270,7 @@ def input_statistics(
 ) -> tuple[list[float], list[float]]:
     """Per-channel mean and std of ``rgb * scale`` over the frames ``rgb[idx]`` (``[N, H, W, 3]``; all of
     them without ``idx``) and, with ``depth_mm`` (``[N, H, W]`` uint16 millimetres, 0 = invalid), of the
-    depth channel as ``normalise`` forms it. A std below 1e-3 (a constant channel) is raised to 1e-3."""
+    depth channel as ``network_input`` forms it. A std below 1e-3 (a constant channel) is raised to 1e-3."""
     frames = range(len(rgb)) if idx is None else idx
     n = len(frames)
     assert n > 0
@@ -761,7 +761,7 @@ def torch_predictor(net: SegNet, norm: Mapping[str, Any]) -> PredictFn:
     @torch.no_grad()
     def predict(rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
         net.eval()
-        x = torch.from_numpy(normalise(rgb, depth, norm))[None]
+        x = torch.from_numpy(network_input(rgb, depth, norm))[None]
         return net(x)[0].argmax(0).numpy().astype(np.uint8)
 
     return predict
@@ -774,7 +774,7 @@ def _predict_arrays(net: SegNet, data: FrameArrays, idx: np.ndarray, norm: Mappi
     depth_needed = len(norm["channels"]) == 4
     for s in range(0, len(idx), batch):
         part = idx[s : s + batch]
-        x = np.stack([normalise(data.rgb[i], data.depth(i) if depth_needed else None, norm) for i in part])
+        x = np.stack([network_input(data.rgb[i], data.depth(i) if depth_needed else None, norm) for i in part])
         pred = net(torch.from_numpy(x)).argmax(1).numpy().astype(np.uint8)
         yield from zip(part, pred, strict=True)
 
@@ -833,7 +833,7 @@ def _batch(
     with_depth = len(cfg.channels) == 4
     for i in idx:
         rgb, depth, labels = augment(data.rgb[i], data.depth_mm[i], data.labels[i], size, rng, cfg.augment)
-        xs.append(normalise(rgb, depth if with_depth else None, norm))
+        xs.append(network_input(rgb, depth if with_depth else None, norm))
         y = labels.astype(np.int64)
         for c in ignore:
             y[labels == c] = IGNORE_INDEX

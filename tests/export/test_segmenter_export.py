@@ -22,7 +22,7 @@ from vpr.export.segmenter import (  # noqa: E402
     main,
     segmenter_id,
 )
-from vpr.models.train_seg import SegTrainConfig, load_segmenter, normalise, train_segmenter  # noqa: E402
+from vpr.models.train_seg import SegTrainConfig, load_segmenter, network_input, train_segmenter  # noqa: E402
 from vpr.runtime.classes import CLASS_NAMES, NUM_CLASSES  # noqa: E402
 from vpr.runtime.embedder import METADATA_KEY, open_session  # noqa: E402
 from vpr.runtime.readers import open_dataset  # noqa: E402
@@ -95,7 +95,7 @@ def test_onnx_matches_torch_on_real_frames_with_a_dynamic_batch(exported, tiny_w
     assert model.graph.input[0].name == "image" and model.graph.output[0].name == "logits"
     assert dims[0].dim_param and [d.dim_value for d in dims[1:]] == [4, 240, 320]
     ds = open_dataset(tiny_world)
-    x = np.stack([normalise(ds[i].rgb, ds[i].depth, ckpt["input"]) for i in (0, 9, 20)])
+    x = np.stack([network_input(ds[i].rgb, ds[i].depth, ckpt["input"]) for i in (0, 9, 20)])
     sess = open_session(out, threads=1)
     got = sess.run(["logits"], {"image": x})[0]
     with torch.no_grad():

@@ -33,7 +33,7 @@ from vpr.models.train_seg import (  # noqa: E402
     load_segmenter,
     main,
     mean_iou,
-    normalise,
+    network_input,
     summarise_confusions,
     torch_predictor,
     train_segmenter,
@@ -48,7 +48,7 @@ from vpr.runtime.readers import Dataset, open_dataset  # noqa: E402
 QUICK = SegTrainConfig(preset="tiny", epochs=1, batch_size=4, crop_width=128, crop_height=96, threads=1, val_frames=4)
 
 
-# ------------------------------------------------------------------ normalise
+# ------------------------------------------------------------------ network_input
 def test_normalise_follows_its_formula_on_literal_pixels():
     rgb = np.array([[[0, 255, 51], [255, 0, 102], [51, 51, 51], [0, 0, 0]]], np.uint8)  # 1x4
     depth = np.array([[np.nan, 100.0, 25.0, -1.0]], np.float32)
@@ -59,21 +59,21 @@ def test_normalise_follows_its_formula_on_literal_pixels():
         "scale": 1 / 255,
         "max_depth": 50.0,
     }
-    x = normalise(rgb, depth, norm)
+    x = network_input(rgb, depth, norm)
     assert x.shape == (4, 1, 4) and x.dtype == np.float32
     np.testing.assert_allclose(x[0, 0], [-2.0, 2.0, -1.2, -2.0], atol=1e-6)  # (r/255 - 0.5) / 0.25
     np.testing.assert_allclose(x[1, 0], [1.0, -1.0, -0.6, -1.0], atol=1e-6)
     np.testing.assert_allclose(x[2, 0], [-0.3, -0.1, -0.3, -0.5], atol=1e-6)
     # depth: NaN -> 0, 100 m clipped to 50, 25 m -> 0.5, negative -> 0
     np.testing.assert_allclose(x[3, 0], [-1.0, 1.0, 0.0, -1.0], atol=1e-6)
-    rgb_only = normalise(rgb, None, norm | {"channels": ["r", "g", "b"], "mean": [0.5] * 3, "std": [0.25, 0.5, 1]})
+    rgb_only = network_input(rgb, None, norm | {"channels": ["r", "g", "b"], "mean": [0.5] * 3, "std": [0.25, 0.5, 1]})
     np.testing.assert_array_equal(rgb_only, x[:3])
     with pytest.raises(ValueError, match="depth channel: pass the frame's depth"):
-        normalise(rgb, None, norm)
+        network_input(rgb, None, norm)
     with pytest.raises(ValueError, match="HxWx3 uint8"):
-        normalise(rgb.astype(np.float32), depth, norm)
+        network_input(rgb.astype(np.float32), depth, norm)
     with pytest.raises(ValueError, match="input channels must be"):
-        normalise(rgb, depth, norm | {"channels": ["b", "g", "r", "depth"]})
+        network_input(rgb, depth, norm | {"channels": ["b", "g", "r", "depth"]})
 
 
 def test_input_statistics_of_constant_frames():

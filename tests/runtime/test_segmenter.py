@@ -661,11 +661,11 @@ def test_the_segmenter_runs_without_torch(tmp_path, without_torch):
 
 
 def test_the_training_sides_normalise_is_ours(tmp_path, rng):
-    """``vpr.models.train_seg.normalise`` and ``Segmenter.preprocess`` agree bit for bit on random frames."""
+    """``vpr.models.train_seg.network_input`` and ``Segmenter.preprocess`` agree bit for bit on random frames."""
     pytest.importorskip("torch")  # the training side imports it
     if not (REPO / "models" / "train_seg.py").is_file():
         pytest.skip("models/train_seg.py is not there yet")
-    from vpr.models.train_seg import normalise
+    from vpr.models.train_seg import network_input
 
     for channels in (("r", "g", "b"), ("r", "g", "b", "depth")):
         meta = our_metadata([ROAD, CAR, BUILDING], channels=channels)
@@ -678,4 +678,4 @@ def test_the_training_sides_normalise_is_ours(tmp_path, rng):
             d[1, :3] = [np.inf, -np.inf, 0.0]
         ours = seg.preprocess(rgbs, depths)
         for b, (rgb, depth) in enumerate(zip(rgbs, depths, strict=True)):
-            np.testing.assert_array_equal(normalise(rgb, depth, meta["input"]), ours[b])
+            np.testing.assert_array_equal(network_input(rgb, depth, meta["input"]), ours[b])
