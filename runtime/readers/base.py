@@ -331,6 +331,15 @@ def depth_to_metres(raw: np.ndarray, metres_per_unit: float) -> np.ndarray:
     return depth
 
 
+def depth_to_units(depth: np.ndarray, units_per_metre: float) -> np.ndarray:
+    """Float metres -> uint16 depth of ``units_per_metre`` a metre (``depth_to_metres``' inverse): 0 (no
+    reading) where the depth is not finite, not positive or deeper than 65535 units."""
+    with np.errstate(invalid="ignore"):
+        units = np.rint(np.asarray(depth, dtype=np.float64) * units_per_metre)
+        units[~np.isfinite(units) | (units <= 0) | (units > 65535)] = 0
+    return units.astype(np.uint16)
+
+
 def scaled_intrinsics(base: Intrinsics, base_size: tuple[int, int], size: tuple[int, int]) -> Intrinsics:
     """``base`` holds at ``base_size`` (width, height); scale it to an image of ``size``.
 

@@ -98,6 +98,7 @@ from vpr.runtime.readers.base import (
     bgr_to_rgb,
     check_positive,
     depth_to_metres,
+    depth_to_units,
     frame_from_parts,
     parse_numbers,
     recording_meta,
@@ -919,17 +920,6 @@ WRITE_TOPICS = {
 #: The images' ``header.frame_id`` (realsense2_camera's colour optical frame) and the poses' world frame.
 WRITE_CAMERA_FRAME = "camera_color_optical_frame"
 WRITE_WORLD_FRAME = "map"
-#: The deepest reading a 16UC1 millimetre image holds.
-MAX_DEPTH_MM_M = 65535 / 1000.0
-
-
-def _depth_mm(depth: np.ndarray) -> np.ndarray:
-    """Metres (NaN = no reading) -> uint16 millimetres; 0 (no reading) where not finite, not positive or
-    deeper than ``MAX_DEPTH_MM_M``."""
-    with np.errstate(invalid="ignore"):
-        mm = np.rint(np.asarray(depth, dtype=np.float64) * 1000.0)
-        mm[~np.isfinite(mm) | (mm <= 0) | (mm > 65535)] = 0
-    return mm.astype(np.uint16)
 
 
 def _write_bag(frames: Iterable[Frame], out: Path, ros: int, start: float, rate_hz: float, storage: str) -> Path:
@@ -1029,7 +1019,7 @@ def _write_bag(frames: Iterable[Frame], out: Path, ros: int, start: float, rate_
                 messages: list[tuple[str, str, Any]] = [
                     ("info", CAMERA_INFO, camera_info(ns, frame)),
                     ("rgb", IMAGE, image(ns, "rgb8", frame.rgb)),
-                    ("depth", IMAGE, image(ns, "16UC1", _depth_mm(frame.depth))),
+                    ("depth", IMAGE, image(ns, "16UC1", depth_to_units(frame.depth, 1000.0))),
                 ]
                 if frame.pose is not None:
                     pose = np.asarray(frame.pose, dtype=np.float64)

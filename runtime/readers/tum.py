@@ -88,6 +88,7 @@ from vpr.runtime.readers.base import (
     check_positive,
     check_same_shape,
     depth_to_metres,
+    depth_to_units,
     frame_from_parts,
     parse_numbers,
     read_image,
@@ -438,15 +439,6 @@ def _check_rotation(pose: np.ndarray, where: str) -> None:
         raise ValueError(f"{where}: the pose's rotation is not a rotation matrix; TUM stores a unit quaternion")
 
 
-def _depth_units(depth: np.ndarray, scale: float = DEPTH_UNITS_PER_METRE) -> np.ndarray:
-    """Metres (NaN = no reading) -> 16-bit units, ``scale`` a metre; readings beyond ``65535 / scale`` metres
-    (``MAX_DEPTH_M`` at TUM's scale) become 0 (no reading)."""
-    with np.errstate(invalid="ignore"):
-        units = np.rint(depth.astype(np.float64) * scale)
-        units[~np.isfinite(units) | (units <= 0) | (units > 65535)] = 0
-    return units.astype(np.uint16)
-
-
 def _imwrite(path: Path, image: np.ndarray) -> None:
     if not cv2.imwrite(str(path), image):
         raise ValueError(f"could not write {path}")
@@ -497,7 +489,7 @@ def write_tum(
             stamp = f"{start + k / rate_hz:.6f}"
             depth_stamp = f"{start + k / rate_hz + depth_offset:.6f}"
             _imwrite(tmp / "rgb" / f"{stamp}.png", np.ascontiguousarray(frame.rgb[:, :, ::-1]))
-            _imwrite(tmp / "depth" / f"{depth_stamp}.png", _depth_units(frame.depth, depth_scale))
+            _imwrite(tmp / "depth" / f"{depth_stamp}.png", depth_to_units(frame.depth, depth_scale))
             rgb_lines.append(f"{stamp} rgb/{stamp}.png")
             depth_lines.append(f"{depth_stamp} depth/{depth_stamp}.png")
             if frame.pose is not None:
