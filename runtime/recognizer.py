@@ -158,8 +158,9 @@ def fuse_position(
     e = np.array([p for _, p in views])
     var = np.array([(v.rmse_m**2 if np.isfinite(v.rmse_m) else 0.0) / max(v.inliers, 1) for v, _ in views]) + 1e-12
     w = 1.0 / var
-    mean = (w / w.sum()) @ e
-    spread2 = float((w / w.sum()) @ ((e - mean) ** 2).sum(axis=1))
+    wn = w / w.sum()
+    mean = wn @ e
+    spread2 = float(wn @ ((e - mean) ** 2).sum(axis=1))
     fused = pose.copy()
     fused[:3, 3] = mean
     return fused, len(views), float(np.sqrt(spread2 + 1.0 / w.sum()))
@@ -346,10 +347,9 @@ class Recognizer:
         cm = self.confidence_model
         rival_m = cm.rival_m if cm is not None else RIVAL_M
         views, sigma = 0, None
-        if pose is not None:
-            pose, views, sigma = fuse_position(pose, v, [(verifications[i], est[i]) for i in order[1:]], rival_m)
         place, place_from, margin, margin_sigmas = best.place, "match", None, None
         if pose is not None:
+            pose, views, sigma = fuse_position(pose, v, [(verifications[i], est[i]) for i in order[1:]], rival_m)
             with self._lock:
                 at = self.db.place_at(pose[:3, 3])
             if at is not None:

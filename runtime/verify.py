@@ -147,7 +147,7 @@ class Structure:
     areas: np.ndarray
     boxes: np.ndarray
     image_size: tuple[int, int]
-    _usable: dict = field(default_factory=dict, init=False, repr=False)  # ``_usable``'s answers
+    _usable_cache: dict = field(default_factory=dict, init=False, repr=False)  # ``_usable``'s answers
 
     def __post_init__(self) -> None:
         n = len(self.labels)
@@ -233,14 +233,14 @@ def _usable(s: Structure, cfg: VerifyConfig) -> np.ndarray:
     """Indices of the blobs that can take part: with depth within range, not of an excluded class. Kept on
     the structure per (depth range, excluded classes): a database entry is a candidate again and again."""
     key = (cfg.max_depth_m, cfg.exclude_labels)
-    idx = s._usable.get(key)
+    idx = s._usable_cache.get(key)
     if idx is None:
         z = s.xyz[:, 2]
         ok = (z > 0) & (z <= cfg.max_depth_m) & np.isfinite(s.xyz[:, 0]) & np.isfinite(s.xyz[:, 1])
         idx = np.flatnonzero(ok & ~_excluded(cfg.exclude_labels)[s.labels])
         idx.flags.writeable = False
-        if len(s._usable) < 4:  # one configuration in practice; a few at most
-            s._usable[key] = idx
+        if len(s._usable_cache) < 4:  # one configuration in practice; a few at most
+            s._usable_cache[key] = idx
     return idx
 
 
@@ -325,7 +325,8 @@ def _verify_batch(
     mc = min(cfg.max_correspondences, flat.shape[1])
     # The mc heaviest pairs per candidate, heaviest first; ties by index (deterministic).
     order = np.argsort(-flat, axis=1, kind="stable")[:, :mc]
-    rows = np.arange(k)[:, None]  # indexes the first axis against (k, ...) index arrays
+    sel = np.arange(k)
+    rows = sel[:, None]  # indexes the first axis against (k, ...) index arrays
     w = flat[rows, order]  # (k, mc)
     valid = w > 0
     count = valid.sum(axis=1)  # (k,)
@@ -363,10 +364,8 @@ def _verify_batch(
     r2 = _residual_sq_all(rot, trans, qp, cp)  # (k, h, mc)
     # each inlier's weight times its gain, summed per hypothesis; the gain is zero beyond the bound and the
     # weight zero for the padding, so only the sets that failed the distance test need masking
-    gain = _gain(r2, thr2, cfg) if cfg.score == "msac" else (r2 <= thr2).astype(np.float64)
-    score = np.where(ok, (gain @ w[..., None])[..., 0], -1.0)
+    score = np.where(ok, (_gain(r2, thr2, cfg) @ w[..., None])[..., 0], -1.0)
     best = np.argmax(score, axis=1)  # (k,)
-    sel = np.arange(k)
     inlier = (r2[sel, best] <= thr2[:, 0]) & valid & ok[sel, best][:, None]  # (k, mc)
     r, t = rot[sel, best], trans[sel, best]
 
@@ -486,11 +485,11 @@ def _residual_sq_all(rot: np.ndarray, trans: np.ndarray, q: np.ndarray, c: np.nd
 
 
 def _gain(r2: np.ndarray, thr2: np.ndarray, cfg: VerifyConfig) -> np.ndarray:
-    """What an inlier (squared residual ``r2``, squared bound ``thr2``) adds to a hypothesis' score: 1
-    (``score="count"``, RANSAC), or ``1 - r2 / thr2`` (``"msac"``), which prefers the motion that aligns
-    its inliers closely."""
+    """What a correspondence (squared residual ``r2``, squared bound ``thr2``) adds to a hypothesis' score,
+    zero beyond the bound: 1 within it (``score="count"``, RANSAC), or ``1 - r2 / thr2`` (``"msac"``),
+    which prefers the motion that aligns its inliers closely."""
     if cfg.score == "count":
-        return np.ones_like(r2)
+        return (r2 <= thr2).astype(np.float64)
     return np.clip(1.0 - r2 / thr2, 0.0, 1.0)
 
 
