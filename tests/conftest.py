@@ -70,6 +70,26 @@ def tiny_world(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def tiny_recordings(tiny_world, tmp_path_factory):
+    """``make(to)``: the tiny world's day and night forward traversals as recordings written by ``vpr-data
+    convert --to TO`` (``tum``, ``rosbag2``), ``{"day": path, "night": path}``, made once per format."""
+    from vpr.runtime.readers.cli import main as data_main
+
+    made: dict[str, dict[str, Path]] = {}
+
+    def make(to: str) -> dict[str, Path]:
+        if to not in made:
+            root = tmp_path_factory.mktemp(to)
+            made[to] = {condition: root / f"{to}-{condition}" for condition in ("day", "night")}
+            for condition, out in made[to].items():
+                argv = ["convert", str(tiny_world), "--to", to, str(out), "--quiet"]
+                assert data_main([*argv, "--condition", condition, "--camera", "forward"]) == 0
+        return made[to]
+
+    return make
+
+
+@pytest.fixture(scope="session")
 def tiny_dense_graphs(tmp_path_factory) -> Path:
     """Graphs of the `tiny` world driven with a frame every metre (160 frames): enough positions for a
     6:2:2 split. Made once per test session."""

@@ -14,7 +14,6 @@ pytest.importorskip("rosbags")
 
 from vpr.runtime.db_cli import main as db_main
 from vpr.runtime.placedb import PlaceDB
-from vpr.runtime.readers.cli import main as data_main
 
 TOPICS = [
     "--rgb-topic",
@@ -29,14 +28,8 @@ TOPICS = [
 
 
 @pytest.fixture(scope="module")
-def bags(tiny_world: Path, tmp_path_factory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("bags")
-    out = {}
-    for condition in ("day", "night"):
-        out[condition] = root / f"bag-{condition}"
-        argv = ["convert", str(tiny_world), "--to", "rosbag2", str(out[condition]), "--quiet"]
-        assert data_main([*argv, "--condition", condition, "--camera", "forward"]) == 0
-    return out
+def bags(tiny_recordings) -> dict[str, Path]:
+    return tiny_recordings("rosbag2")
 
 
 def test_a_night_bag_is_found_against_a_day_bags_map(bags, tmp_path: Path, capsys) -> None:

@@ -12,20 +12,13 @@ import pytest
 
 from vpr.runtime.db_cli import main as db_main
 from vpr.runtime.placedb import PlaceDB
-from vpr.runtime.readers.cli import main as data_main
 
 INTRINSICS = "160,160,159.5,119.5"
 
 
 @pytest.fixture(scope="module")
-def recordings(tiny_world: Path, tmp_path_factory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("tum")
-    out = {}
-    for condition in ("day", "night"):
-        out[condition] = root / f"tum-{condition}"
-        argv = ["convert", str(tiny_world), "--to", "tum", str(out[condition]), "--quiet"]
-        assert data_main([*argv, "--condition", condition, "--camera", "forward"]) == 0
-    return out
+def recordings(tiny_recordings) -> dict[str, Path]:
+    return tiny_recordings("tum")
 
 
 def test_a_night_recording_is_found_against_a_day_recordings_map(recordings, tmp_path: Path, capsys) -> None:
