@@ -161,20 +161,28 @@ class SimConfig:
     world: WorldConfig = field(default_factory=WorldConfig)
 
     def __post_init__(self) -> None:
+        self._check_traversals()
+        self._check_lanes()
+        self._check_sizes()
+
+    def _check_traversals(self) -> None:
         _check_names("condition", self.conditions, CONDITIONS)
         _check_names("season", self.seasons, SEASONS)
         for cam in self.cameras:
             camera_yaw_deg(cam)
         if len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"cameras repeat: {', '.join(self.cameras)}")
-        if not self.conditions:
-            raise ValueError("at least one condition (traversal) is needed")
-        if not self.cameras:
-            raise ValueError("at least one camera is needed")
-        if not self.seasons:
-            raise ValueError("at least one season is needed")
+        for what, values in (
+            ("condition (traversal)", self.conditions),
+            ("camera", self.cameras),
+            ("season", self.seasons),
+        ):
+            if not values:
+                raise ValueError(f"at least one {what} is needed")
         if not self.lanes:
             raise ValueError("at least one lane is needed (0.0: the vehicle's own lane)")
+
+    def _check_lanes(self) -> None:
         w = self.world
         margin = 1.0  # the vehicle's centre stays this far inside the road's edge
         lo, hi = w.lane_offset - (w.road_width / 2 - margin), w.lane_offset + (w.road_width / 2 - margin)
@@ -185,6 +193,8 @@ class SimConfig:
                     f"from {lo:g} to {hi:g} for a {w.road_width:g} m road driven {w.lane_offset:g} m right of "
                     "its centre"
                 )
+
+    def _check_sizes(self) -> None:
         if self.num_places < 1:
             raise ValueError(f"num_places must be at least 1, got {self.num_places}")
         if not (self.place_spacing > 0 and self.frame_step > 0):

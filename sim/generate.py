@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from vpr.runtime import code_version
 from vpr.runtime.classes import class_table_json
+from vpr.runtime.files import atomic_path
 from vpr.runtime.readers.sim import COLUMNS, FORMAT_NAME, KNOWN_VERSIONS
 from vpr.sim.config import SimConfig, Traversal, camera_key
 from vpr.sim.render import Renderer
@@ -97,7 +98,7 @@ THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 @contextmanager
 def _one_thread_per_worker() -> Iterator[None]:
     """Workers are started with their math libraries on one thread each: the processes already use
-    every core, and BLAS threads on top of them oversubscribe it (measured: twice the CPU per frame)."""
+    every core, and BLAS threads on top of them oversubscribe it."""
     saved = {k: os.environ.get(k) for k in THREAD_VARS}
     os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
     try:
@@ -162,9 +163,8 @@ def _sequence_json(t: Traversal) -> dict:
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
 def _write_manifest(path: Path, rows: list[dict[str, str]]) -> None:
@@ -172,9 +172,8 @@ def _write_manifest(path: Path, rows: list[dict[str, str]]) -> None:
     writer = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    tmp = path.with_suffix(".csv.tmp")
-    tmp.write_text(buf.getvalue())
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(buf.getvalue())
 
 
 @lru_cache(maxsize=1)

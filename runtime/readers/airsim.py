@@ -56,17 +56,7 @@ import numpy as np
 from vpr.runtime.classes import AIRSIM_TO_OURS, lookup_table
 from vpr.runtime.frame import Frame, FrameMeta, Intrinsics
 from vpr.runtime.places import assign_places, bin_by_distance
-from vpr.runtime.readers.base import (
-    Dataset,
-    FrameRecord,
-    bgr_to_rgb,
-    check_same_shape,
-    depth_to_metres,
-    frame_from_parts,
-    parse_numbers,
-    read_image,
-    scaled_intrinsics,
-)
+from vpr.runtime.readers.base import Dataset, FrameRecord, LabelledImages, parse_numbers
 
 FORMAT_NAME = "xview-airsim"
 BASE_SIZE: tuple[int, int] = (1024, 576)
@@ -78,6 +68,8 @@ CAMERA_TO_IMAGE = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]
 #: The optical axes in body coordinates (columns): R_BO = C^T.
 OPTICAL_IN_BODY = CAMERA_TO_IMAGE.T
 _RGB_NAME = re.compile(r"^rgb_(\d+)\.png$")
+#: Colour 8-bit BGR(A); labels 8-bit, 1, 3 or 4 channels; depth 8-bit, 1 channel.
+IMAGES = LabelledImages("AirSim", (3, 4), (8, (1, 3, 4)), (8, (1,)), DEPTH_METRES_PER_UNIT, BASE_INTRINSICS, BASE_SIZE)
 
 
 @functools.cache
@@ -179,83 +171,93 @@ class AirsimDataset(Dataset):
         cameras = sorted(p.name for p in rgb_root.iterdir() if p.is_dir()) if rgb_root.is_dir() else []
         if not cameras:
             raise FileNotFoundError(f"no AirSim cameras in {root}: looked for folders RGB/<cam>/ holding rgb_N.png")
-
         parsed: dict[Path, list[tuple[float, ...]]] = {}
-        per_camera: list[_CameraFrames] = []
-        for cam in cameras:
-            for folder in (root / "Depth" / cam, root / "GT" / "LABELS" / cam):
-                if not folder.is_dir():
-                    raise FileNotFoundError(
-                        f"AirSim folder not found: {folder} (every camera of RGB/ needs its depth and labels)"
-                    )
-            found = sorted(
-                (int(m.group(1)), m.group(1)) for p in (rgb_root / cam).iterdir() if (m := _RGB_NAME.match(p.name))
-            )
-            indices = [n for n, _ in found]
-            if len(set(indices)) != len(indices):
-                raise ValueError(f"AirSim camera folder {rgb_root / cam} has two rgb_N.png of the same N")
-            if not indices:
-                raise ValueError(f"AirSim camera folder {rgb_root / cam} holds no rgb_N.png images")
-            path = waypoints_file(root, cam, cameras)
-            if path not in parsed:
-                parsed[path] = read_waypoints(path)
-            rows = parsed[path]
-            if indices[-1] >= len(rows):
-                raise ValueError(
-                    f"waypoints file {path} has {len(rows)} rows, but camera {cam!r} has frame "
-                    f"rgb_{found[-1][1]}.png (row N belongs to frame N, counting from 0)"
-                )
-            per_camera.append(_CameraFrames(cam, indices, [t for _, t in found], [rows[i] for i in indices]))
-
-        reference = next((c for c in per_camera if c.name == "forward"), per_camera[0])
-        ref_positions = np.array([w[:3] for w in reference.waypoints])
-        ref_places = bin_by_distance(ref_positions, self.place_spacing, vertical_axis=VERTICAL_AXIS)
-
+        per_camera = [_camera_frames(root, cam, cameras, parsed) for cam in cameras]
         records = []
-        for cam in per_camera:
-            positions = np.array([w[:3] for w in cam.waypoints])
-            if cam is reference:
-                places = ref_places
-            else:
-                places = assign_places(positions, ref_positions, ref_places, vertical_axis=VERTICAL_AXIS)
-            for i, n, waypoint, place in zip(cam.indices, cam.stems, cam.waypoints, places, strict=True):
-                rgb = rgb_root / cam.name / f"rgb_{n}.png"
-                try:
-                    pose = waypoint_pose(waypoint)
-                except ValueError as e:
-                    raise ValueError(f"waypoint of frame {rgb}: {e}") from None
-                meta = FrameMeta(
-                    source=str(rgb),
-                    sequence=root.resolve().name,
-                    condition="",
-                    camera=cam.name,
-                    index=i,
-                    place=int(place),
-                    position=(waypoint[0], waypoint[1], waypoint[2]),
-                )
-                records.append(
-                    FrameRecord(
-                        meta=meta,
-                        rgb=rgb,
-                        depth=root / "Depth" / cam.name / f"depth_{n}.png",
-                        labels=root / "GT" / "LABELS" / cam.name / f"segmentation_label_{n}.png",
-                        pose=tuple(float(v) for v in pose.ravel()),
-                    )
-                )
+        for cam, places in zip(per_camera, _places(per_camera, self.place_spacing), strict=True):
+            records.extend(_records(root, cam, places))
         super().__init__(root, records)
 
     def load(self, record: FrameRecord) -> Frame:
-        assert record.labels is not None
-        rgb = read_image(record.rgb, what="AirSim rgb", bit_depth=8, channels=(3, 4))
-        raw_labels = read_image(record.labels, what="AirSim labels", bit_depth=8, channels=(1, 3, 4))
-        check_same_shape(("rgb", record.rgb, rgb), ("labels", record.labels, raw_labels))
-        raw_depth = read_image(record.depth, what="AirSim depth", bit_depth=8, channels=(1,))
-        check_same_shape(("depth", record.depth, raw_depth), ("labels", record.labels, raw_labels))
-        ids = raw_labels if raw_labels.ndim == 2 else raw_labels[:, :, 2]
-        labels = _label_table()[ids]
-        depth = depth_to_metres(raw_depth, DEPTH_METRES_PER_UNIT)
-        intrinsics = scaled_intrinsics(BASE_INTRINSICS, BASE_SIZE, (rgb.shape[1], rgb.shape[0]))
-        return frame_from_parts(record, bgr_to_rgb(rgb), depth, labels, intrinsics)
+        return IMAGES.load(record, _label_ids)
+
+
+def _label_ids(raw: np.ndarray) -> np.ndarray:
+    """Our class ids of an AirSim label image: the id in PNG channel R (index 2 in BGR), or the one channel."""
+    return _label_table()[raw if raw.ndim == 2 else raw[:, :, 2]]
+
+
+def _camera_frames(
+    root: Path, cam: str, cameras: list[str], parsed: dict[Path, list[tuple[float, ...]]]
+) -> _CameraFrames:
+    """Camera ``cam``'s frame numbers and waypoints; ``parsed`` caches the waypoint files read."""
+    rgb_root = root / "RGB"
+    for folder in (root / "Depth" / cam, root / "GT" / "LABELS" / cam):
+        if not folder.is_dir():
+            raise FileNotFoundError(
+                f"AirSim folder not found: {folder} (every camera of RGB/ needs its depth and labels)"
+            )
+    found = sorted((int(m.group(1)), m.group(1)) for p in (rgb_root / cam).iterdir() if (m := _RGB_NAME.match(p.name)))
+    indices = [n for n, _ in found]
+    if len(set(indices)) != len(indices):
+        raise ValueError(f"AirSim camera folder {rgb_root / cam} has two rgb_N.png of the same N")
+    if not indices:
+        raise ValueError(f"AirSim camera folder {rgb_root / cam} holds no rgb_N.png images")
+    path = waypoints_file(root, cam, cameras)
+    if path not in parsed:
+        parsed[path] = read_waypoints(path)
+    rows = parsed[path]
+    if indices[-1] >= len(rows):
+        raise ValueError(
+            f"waypoints file {path} has {len(rows)} rows, but camera {cam!r} has frame "
+            f"rgb_{found[-1][1]}.png (row N belongs to frame N, counting from 0)"
+        )
+    return _CameraFrames(cam, indices, [t for _, t in found], [rows[i] for i in indices])
+
+
+def _places(per_camera: list[_CameraFrames], spacing: float) -> list[np.ndarray]:
+    """Each camera's place ids: the reference camera's positions binned, the others' nearest reference place
+    (see the module docstring)."""
+    reference = next((c for c in per_camera if c.name == "forward"), per_camera[0])
+    ref_positions = np.array([w[:3] for w in reference.waypoints])
+    ref_places = bin_by_distance(ref_positions, spacing, vertical_axis=VERTICAL_AXIS)
+    places = []
+    for cam in per_camera:
+        if cam is reference:
+            places.append(ref_places)
+        else:
+            positions = np.array([w[:3] for w in cam.waypoints])
+            places.append(assign_places(positions, ref_positions, ref_places, vertical_axis=VERTICAL_AXIS))
+    return places
+
+
+def _records(root: Path, cam: _CameraFrames, places: np.ndarray) -> list[FrameRecord]:
+    records = []
+    for i, n, waypoint, place in zip(cam.indices, cam.stems, cam.waypoints, places, strict=True):
+        rgb = root / "RGB" / cam.name / f"rgb_{n}.png"
+        try:
+            pose = waypoint_pose(waypoint)
+        except ValueError as e:
+            raise ValueError(f"waypoint of frame {rgb}: {e}") from None
+        meta = FrameMeta(
+            source=str(rgb),
+            sequence=root.resolve().name,
+            condition="",
+            camera=cam.name,
+            index=i,
+            place=int(place),
+            position=(waypoint[0], waypoint[1], waypoint[2]),
+        )
+        records.append(
+            FrameRecord(
+                meta=meta,
+                rgb=rgb,
+                depth=root / "Depth" / cam.name / f"depth_{n}.png",
+                labels=root / "GT" / "LABELS" / cam.name / f"segmentation_label_{n}.png",
+                pose=tuple(float(v) for v in pose.ravel()),
+            )
+        )
+    return records
 
 
 __all__ = [

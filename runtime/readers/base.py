@@ -6,7 +6,9 @@ frame's images and returns a ``vpr.runtime.frame.Frame``.
 
 The helpers at the bottom are shared by every reader: ``read_image`` (``cv2.imread`` with
 ``IMREAD_UNCHANGED`` plus checks of bit depth, channels and size, each error naming the file),
-``check_same_shape``, ``depth_to_metres``, ``bgr_to_rgb``, ``scaled_intrinsics`` and ``parse_numbers``.
+``check_same_shape``, ``LabelledImages`` (how SYNTHIA and AirSim store a frame), ``depth_to_metres``,
+``bgr_to_rgb``, ``scaled_intrinsics``, ``parse_numbers`` and ``finite_float``; and by the writers (TUM, ROS
+bags): ``depth_to_units``, ``same_camera``, ``frame_where``, ``check_rotation`` and ``check_finite``.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import copy
 import math
 import numbers
 import operator
-from collections.abc import Collection, Iterable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import ClassVar
@@ -316,6 +318,36 @@ def check_same_shape(first: tuple[str, Path, np.ndarray], second: tuple[str, Pat
         )
 
 
+@dataclass(frozen=True)
+class LabelledImages:
+    """How a labelled source (SYNTHIA, AirSim) stores a frame: an 8-bit colour image of ``rgb_channels``,
+    a label image and a depth image of ``(bit depth, channel counts)`` each, depth in ``metres_per_unit``
+    (0 = no reading), and its camera, ``intrinsics`` at ``size`` (width, height), scaled for another size.
+    ``source`` names the images in messages (``"<source> rgb"``, ...)."""
+
+    source: str
+    rgb_channels: tuple[int, ...]
+    labels: tuple[int, tuple[int, ...]]
+    depth: tuple[int, tuple[int, ...]]
+    metres_per_unit: float
+    intrinsics: Intrinsics
+    size: tuple[int, int]
+
+    def load(self, record: FrameRecord, label_ids: Callable[[np.ndarray], np.ndarray]) -> Frame:
+        """The record's frame; ``label_ids`` maps the label image as stored to our class ids. The three
+        images must be of one size (``ValueError`` naming the files otherwise)."""
+        assert record.labels is not None
+        name = self.source
+        rgb = read_image(record.rgb, what=f"{name} rgb", bit_depth=8, channels=self.rgb_channels)
+        raw_labels = read_image(record.labels, what=f"{name} labels", bit_depth=self.labels[0], channels=self.labels[1])
+        check_same_shape(("rgb", record.rgb, rgb), ("labels", record.labels, raw_labels))
+        raw_depth = read_image(record.depth, what=f"{name} depth", bit_depth=self.depth[0], channels=self.depth[1])
+        check_same_shape(("depth", record.depth, raw_depth), ("labels", record.labels, raw_labels))
+        depth = depth_to_metres(raw_depth, self.metres_per_unit)
+        intrinsics = scaled_intrinsics(self.intrinsics, self.size, (rgb.shape[1], rgb.shape[0]))
+        return frame_from_parts(record, bgr_to_rgb(rgb), depth, label_ids(raw_labels), intrinsics)
+
+
 def bgr_to_rgb(image: np.ndarray) -> np.ndarray:
     """OpenCV's BGR (or BGRA, alpha dropped) -> a contiguous RGB array."""
     assert image.ndim == 3 and image.shape[2] in (3, 4), image.shape
@@ -388,12 +420,31 @@ def same_camera(first: Frame | None, frame: Frame, k: int, holds: str) -> Frame:
     if first is None:
         return frame
     if frame.size != first.size or frame.intrinsics != first.intrinsics:
-        where = f"frame {k}" + (f" ({frame.meta.source})" if frame.meta.source else "")
+        size, base = f"{frame.size[0]}x{frame.size[1]}", f"{first.size[0]}x{first.size[1]}"
         raise ValueError(
-            f"{where}: {frame.size[0]}x{frame.size[1]} with intrinsics {frame.intrinsics.as_tuple()} differs from "
-            f"frame 0's {first.size[0]}x{first.size[1]} with {first.intrinsics.as_tuple()}; {holds} one camera"
+            f"{frame_where(k, frame)}: {size} with intrinsics {frame.intrinsics.as_tuple()} differs from "
+            f"frame 0's {base} with {first.intrinsics.as_tuple()}; {holds} one camera"
         )
     return first
+
+
+def frame_where(k: int, frame: Frame) -> str:
+    """Frame ``k`` of a writer's stream, for messages: ``"frame 3 (its source)"``."""
+    return f"frame {k}" + (f" ({frame.meta.source})" if frame.meta.source else "")
+
+
+def check_rotation(pose: np.ndarray, where: str, note: str = "") -> None:
+    """``ValueError`` unless the (4, 4) ``pose``'s rotation is a rotation matrix (orthonormal, det > 0); the
+    message starts with ``where`` and ends with ``note``."""
+    r = pose[:3, :3]
+    if not (np.allclose(r.T @ r, np.eye(3), atol=1e-5) and np.linalg.det(r) > 0):
+        raise ValueError(f"{where}: the pose's rotation is not a rotation matrix{note}")
+
+
+def check_finite(name: str, value: object) -> None:
+    """``ValueError`` unless ``value`` is a finite real number (not a bool): a writer's option."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
 
 
 def check_positive(name: str, value: object, unit: str) -> None:
@@ -408,14 +459,21 @@ def parse_numbers(fields: Sequence[str], count: int, where: str) -> tuple[float,
         raise ValueError(f"{where}: expected {count} numbers, found {len(fields)}")
     out = []
     for k, text in enumerate(fields):
-        try:
-            value = float(text)
-        except ValueError:
-            raise ValueError(f"{where}: number {k + 1} of {count} is not a number: {text!r}") from None
-        if not math.isfinite(value):
-            raise ValueError(f"{where}: number {k + 1} of {count} is not finite: {text!r}")
-        out.append(value)
+        number = f"{where}: number {k + 1} of {count}"
+        out.append(finite_float(text, f"{number} is not a number:", f"{number} is not finite:"))
     return tuple(out)
+
+
+def finite_float(text: str, not_a_number: str, not_finite: str) -> float:
+    """``float(text)``; ``ValueError`` ``"<not_a_number> 'text'"`` if it is no number, ``"<not_finite>
+    'text'"`` if it is infinite or NaN."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{not_a_number} {text!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{not_finite} {text!r}")
+    return value
 
 
 def frame_from_parts(

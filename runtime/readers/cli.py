@@ -39,7 +39,7 @@ from typing import Any, TextIO
 from tqdm import tqdm
 
 from vpr.runtime.readers import READER_OPTIONS, Dataset, open_dataset, open_frames, reader_kwargs
-from vpr.runtime.readers.rosbag import write_rosbag1, write_rosbag2
+from vpr.runtime.readers.rosbag_write import write_rosbag1, write_rosbag2
 from vpr.runtime.readers.tum import DEPTH_UNITS_PER_METRE, WRITE_RATE_HZ, WRITE_START, write_tum
 
 PROG = "vpr-data"

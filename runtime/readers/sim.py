@@ -25,17 +25,18 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 from pathlib import Path
 from typing import Any
 
 from vpr.runtime.classes import NUM_CLASSES
+from vpr.runtime.files import check_format
 from vpr.runtime.frame import Frame, FrameMeta, Intrinsics
 from vpr.runtime.readers.base import (
     Dataset,
     FrameRecord,
     bgr_to_rgb,
     depth_to_metres,
+    finite_float,
     frame_from_parts,
     parse_numbers,
     read_image,
@@ -118,13 +119,7 @@ def read_dataset_json(path: Path) -> dict[str, Any]:
         raise ValueError(f"{path} is not valid JSON: {e}") from None
     if not isinstance(info, dict):
         raise ValueError(f"{path} must hold a JSON object, found {type(info).__name__}")
-    fmt = info.get("format")
-    if fmt != FORMAT_NAME:
-        raise ValueError(f"{path}: format is {fmt!r}, expected {FORMAT_NAME!r}")
-    version = info.get("format_version")
-    if isinstance(version, bool) or version not in KNOWN_VERSIONS:
-        known = ", ".join(str(v) for v in KNOWN_VERSIONS)
-        raise ValueError(f"{path}: unknown format_version {version!r}; this reader knows version {known}")
+    check_format(info, path, FORMAT_NAME, KNOWN_VERSIONS)
     if info.get("complete") is False:
         raise ValueError(f"{path}: the dataset is incomplete (its generation did not finish); make it again")
     return info
@@ -164,23 +159,15 @@ def _parse_row(path: Path, line: int, root: Path, row: dict[str, str]) -> FrameR
     def where(column: str) -> str:
         return f"{path}, line {line}, column {column!r}"
 
-    ints: dict[str, int] = {}
-    for name in _INT_COLUMNS:
-        text = row[name].strip()
-        try:
-            ints[name] = int(text)
-        except ValueError:
-            raise ValueError(f"{where(name)}: expected an integer, found {text!r}") from None
-    floats: dict[str, float] = {}
-    for name in _FLOAT_COLUMNS:
-        text = row[name].strip()
-        try:
-            value = float(text)
-        except ValueError:
-            raise ValueError(f"{where(name)}: expected a number, found {text!r}") from None
-        if not math.isfinite(value):
-            raise ValueError(f"{where(name)}: expected a finite number, found {text!r}")
-        floats[name] = value
+    ints = {name: _parse_int(row[name].strip(), where(name)) for name in _INT_COLUMNS}
+    floats = {
+        name: finite_float(
+            row[name].strip(),
+            f"{where(name)}: expected a number, found",
+            f"{where(name)}: expected a finite number, found",
+        )
+        for name in _FLOAT_COLUMNS
+    }
     texts = {name: row[name].strip() for name in _TEXT_COLUMNS}
     for name, text in texts.items():
         if not text and name != "labels":  # no labels: an RGB-D-only dataset
@@ -215,6 +202,13 @@ def _parse_row(path: Path, line: int, root: Path, row: dict[str, str]) -> FrameR
         intrinsics=intrinsics,
         size=(ints["width"], ints["height"]),
     )
+
+
+def _parse_int(text: str, where: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"{where}: expected an integer, found {text!r}") from None
 
 
 __all__ = ["COLUMNS", "FORMAT_NAME", "KNOWN_VERSIONS", "SimDataset", "read_dataset_json", "read_manifest"]

@@ -49,17 +49,7 @@ import numpy as np
 from vpr.runtime.classes import SYNTHIA_TO_OURS, lookup_table
 from vpr.runtime.frame import Frame, FrameMeta, Intrinsics
 from vpr.runtime.places import assign_places, bin_by_distance
-from vpr.runtime.readers.base import (
-    Dataset,
-    FrameRecord,
-    bgr_to_rgb,
-    check_same_shape,
-    depth_to_metres,
-    frame_from_parts,
-    parse_numbers,
-    read_image,
-    scaled_intrinsics,
-)
+from vpr.runtime.readers.base import Dataset, FrameRecord, LabelledImages, parse_numbers
 
 FORMAT_NAME = "synthia-seqs"
 STEREO_PREFIXES: dict[str, str] = {"Stereo_Left": "", "Stereo_Right": "right-"}
@@ -67,6 +57,8 @@ OMNI_NAMES: dict[str, str] = {"Omni_F": "forward", "Omni_L": "left", "Omni_B": "
 BASE_SIZE: tuple[int, int] = (1280, 760)
 BASE_INTRINSICS = Intrinsics(532.740352, 532.740352, 640.0, 380.0)
 VERTICAL_AXIS = 1  # Unity: y up (an assumption, see the module docstring)
+#: Colour 8-bit BGR; labels 16-bit BGR, the class id in R; depth 16-bit centimetres, channel 0 read.
+IMAGES = LabelledImages("SYNTHIA", (3,), (16, (3,)), (16, (1, 3, 4)), 0.01, BASE_INTRINSICS, BASE_SIZE)
 _SEQUENCE_NAME = re.compile(r"^SYNTHIA-SEQS-\d+-(?P<condition>[A-Za-z0-9_]+)$")
 
 
@@ -198,25 +190,7 @@ class SynthiaDataset(Dataset):
             for seq in sequences
             for stereo, omni in camera_folders(seq)
         ]
-        if cameras is not None:
-            wanted = {cameras} if isinstance(cameras, str) else set(cameras)
-            have = sorted({c.name for c in all_cams})
-            unknown = sorted(wanted - set(have))
-            if unknown:
-                raise ValueError(
-                    f"unknown SYNTHIA camera {', '.join(map(repr, unknown))} in {root}; the cameras it has: "
-                    f"{', '.join(have)}"
-                )
-            selected = [c for c in all_cams if c.name in wanted]
-        else:
-            selected = all_cams
-        for cam in selected:
-            for kind in ("Depth", "GT/LABELS"):
-                folder = cam.folder(kind)
-                if not folder.is_dir():
-                    needed = "depth is required by this project" if kind == "Depth" else "labels are required"
-                    raise FileNotFoundError(f"SYNTHIA {kind} folder not found: {folder} ({needed})")
-
+        selected = _select(all_cams, cameras, root)
         self.place_spacing = float(place_spacing)
         poses: dict[Path, np.ndarray | None] = {}
 
@@ -228,59 +202,83 @@ class SynthiaDataset(Dataset):
 
         frames = [(cam, i) for cam in selected for i in cam.indices()]
         frame_poses = [pose_of(cam, i) for cam, i in frames]
-
-        # Places: the reference trajectory, then every other frame by nearest reference position.
-        places = np.full(len(frames), -1, dtype=np.int64)
-        reference = _reference_trajectory(all_cams, pose_of)
-        if reference is not None:
-            ref_cam, ref_indices, ref_positions = reference
-            ref_places = bin_by_distance(ref_positions, self.place_spacing, vertical_axis=VERTICAL_AXIS)
-            direct = {(ref_cam, i): p for i, p in zip(ref_indices, ref_places, strict=True)}
-            others = [k for k, key in enumerate(frames) if frame_poses[k] is not None and key not in direct]
-            for k, (cam, i) in enumerate(frames):
-                if (cam, i) in direct:
-                    places[k] = direct[(cam, i)]
-            if others:
-                positions = np.array([_translation(frame_poses[k]) for k in others])
-                places[others] = assign_places(positions, ref_positions, ref_places, vertical_axis=VERTICAL_AXIS)
-
-        records = []
-        for (cam, i), pose, place in zip(frames, frame_poses, places, strict=True):
-            rgb = cam.image_path("RGB", i)
-            meta = FrameMeta(
-                source=str(rgb),
-                sequence=cam.sequence,
-                condition=condition_of(cam.sequence),
-                camera=cam.name,
-                index=i,
-                place=int(place),
-                position=None if pose is None else (float(pose[0, 3]), float(pose[1, 3]), float(pose[2, 3])),
-                extra={"stereo": cam.stereo, "omni": cam.omni},
-            )
-            records.append(
-                FrameRecord(
-                    meta=meta,
-                    rgb=rgb,
-                    depth=cam.image_path("Depth", i),
-                    labels=cam.image_path("GT/LABELS", i),
-                    pose=None if pose is None else tuple(float(v) for v in pose.ravel()),
-                )
-            )
+        places = _places(frames, frame_poses, _reference_trajectory(all_cams, pose_of), self.place_spacing)
+        records = [
+            _record(cam, i, pose, int(place)) for (cam, i), pose, place in zip(frames, frame_poses, places, strict=True)
+        ]
         if not records:
             raise ValueError(f"no RGB/<stereo>/<omni>/NNNNNN.png frames in {root}")
         super().__init__(root, records)
 
     def load(self, record: FrameRecord) -> Frame:
-        assert record.labels is not None
-        rgb = read_image(record.rgb, what="SYNTHIA rgb", bit_depth=8, channels=(3,))
-        raw_labels = read_image(record.labels, what="SYNTHIA labels", bit_depth=16, channels=(3,))
-        check_same_shape(("rgb", record.rgb, rgb), ("labels", record.labels, raw_labels))
-        raw_depth = read_image(record.depth, what="SYNTHIA depth", bit_depth=16, channels=(1, 3, 4))
-        check_same_shape(("depth", record.depth, raw_depth), ("labels", record.labels, raw_labels))
-        labels = _label_table()[raw_labels[:, :, 2]]
-        depth = depth_to_metres(raw_depth, 0.01)
-        intrinsics = scaled_intrinsics(BASE_INTRINSICS, BASE_SIZE, (rgb.shape[1], rgb.shape[0]))
-        return frame_from_parts(record, bgr_to_rgb(rgb), depth, labels, intrinsics)
+        return IMAGES.load(record, lambda raw: _label_table()[raw[:, :, 2]])
+
+
+def _select(all_cams: list[_Camera], cameras: Collection[str] | None, root: Path) -> list[_Camera]:
+    """The cameras named in ``cameras`` (all for ``None``), each checked to have its depth and labels."""
+    selected = all_cams
+    if cameras is not None:
+        wanted = {cameras} if isinstance(cameras, str) else set(cameras)
+        have = sorted({c.name for c in all_cams})
+        unknown = sorted(wanted - set(have))
+        if unknown:
+            raise ValueError(
+                f"unknown SYNTHIA camera {', '.join(map(repr, unknown))} in {root}; the cameras it has: "
+                f"{', '.join(have)}"
+            )
+        selected = [c for c in all_cams if c.name in wanted]
+    for cam in selected:
+        for kind in ("Depth", "GT/LABELS"):
+            folder = cam.folder(kind)
+            if not folder.is_dir():
+                needed = "depth is required by this project" if kind == "Depth" else "labels are required"
+                raise FileNotFoundError(f"SYNTHIA {kind} folder not found: {folder} ({needed})")
+    return selected
+
+
+def _places(
+    frames: list[tuple[_Camera, int]],
+    frame_poses: list[np.ndarray | None],
+    reference: tuple[_Camera, list[int], np.ndarray] | None,
+    spacing: float,
+) -> np.ndarray:
+    """The place of each frame: the reference trajectory binned, every other frame with a pose by its
+    nearest reference position, -1 without poses."""
+    places = np.full(len(frames), -1, dtype=np.int64)
+    if reference is None:
+        return places
+    ref_cam, ref_indices, ref_positions = reference
+    ref_places = bin_by_distance(ref_positions, spacing, vertical_axis=VERTICAL_AXIS)
+    direct = {(ref_cam, i): p for i, p in zip(ref_indices, ref_places, strict=True)}
+    others = [k for k, key in enumerate(frames) if frame_poses[k] is not None and key not in direct]
+    for k, key in enumerate(frames):
+        if key in direct:
+            places[k] = direct[key]
+    if others:
+        positions = np.array([_translation(frame_poses[k]) for k in others])
+        places[others] = assign_places(positions, ref_positions, ref_places, vertical_axis=VERTICAL_AXIS)
+    return places
+
+
+def _record(cam: _Camera, i: int, pose: np.ndarray | None, place: int) -> FrameRecord:
+    rgb = cam.image_path("RGB", i)
+    meta = FrameMeta(
+        source=str(rgb),
+        sequence=cam.sequence,
+        condition=condition_of(cam.sequence),
+        camera=cam.name,
+        index=i,
+        place=place,
+        position=None if pose is None else (float(pose[0, 3]), float(pose[1, 3]), float(pose[2, 3])),
+        extra={"stereo": cam.stereo, "omni": cam.omni},
+    )
+    return FrameRecord(
+        meta=meta,
+        rgb=rgb,
+        depth=cam.image_path("Depth", i),
+        labels=cam.image_path("GT/LABELS", i),
+        pose=None if pose is None else tuple(float(v) for v in pose.ravel()),
+    )
 
 
 def _reference_trajectory(

@@ -66,18 +66,15 @@ is read back with ``intrinsics=``/``--intrinsics``.
 from __future__ import annotations
 
 import math
-import numbers
-import os
 import re
-import shutil
-import tempfile
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from vpr.runtime.files import atomic_path
 from vpr.runtime.frame import Frame, Intrinsics
 from vpr.runtime.readers.airsim import quaternion_to_matrix
 from vpr.runtime.readers.base import (
@@ -85,11 +82,14 @@ from vpr.runtime.readers.base import (
     Dataset,
     FrameRecord,
     bgr_to_rgb,
+    check_finite,
     check_positive,
+    check_rotation,
     check_same_shape,
     depth_to_metres,
     depth_to_units,
     frame_from_parts,
+    frame_where,
     parse_numbers,
     read_image,
     recording_meta,
@@ -433,15 +433,20 @@ def rotation_to_quaternion(rotation: np.ndarray) -> np.ndarray:
     return -out if out[3] < 0 else out
 
 
-def _check_rotation(pose: np.ndarray, where: str) -> None:
-    r = pose[:3, :3]
-    if not (np.allclose(r.T @ r, np.eye(3), atol=1e-5) and np.linalg.det(r) > 0):
-        raise ValueError(f"{where}: the pose's rotation is not a rotation matrix; TUM stores a unit quaternion")
-
-
 def _imwrite(path: Path, image: np.ndarray) -> None:
     if not cv2.imwrite(str(path), image):
         raise ValueError(f"could not write {path}")
+
+
+@dataclass
+class _Lists:
+    """The lines of ``rgb.txt``, ``depth.txt`` and ``groundtruth.txt`` as ``write_tum`` collects them, and
+    the first frame (whose camera every other frame must share)."""
+
+    rgb: list[str] = field(default_factory=list)
+    depth: list[str] = field(default_factory=list)
+    poses: list[str] = field(default_factory=list)
+    first: Frame | None = None
 
 
 def write_tum(
@@ -466,65 +471,68 @@ def write_tum(
     and renamed when complete, so an error (``ValueError`` naming the frame) leaves nothing half-written.
     """
     out = Path(out)
+    _check_write_options(out, start, rate_hz, depth_offset, depth_scale)
+    with atomic_path(out) as tmp:
+        (tmp / "rgb").mkdir(parents=True)
+        (tmp / "depth").mkdir()
+        lists = _write_images(tmp, frames, start, rate_hz, depth_offset, depth_scale)
+        if lists.first is None:
+            raise ValueError(f"no frames to write to {out}")
+        _write_lists(tmp, lists, rate_hz)
+        if out.exists():
+            out.rmdir()  # an empty folder, replaced by the new one
+    return out
+
+
+def _check_write_options(out: Path, start: float, rate_hz: float, depth_offset: float, depth_scale: float) -> None:
     check_positive("depth_scale", depth_scale, "depth units per metre")
     for name, value in (("start", start), ("rate_hz", rate_hz), ("depth_offset", depth_offset)):
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
-            raise ValueError(f"{name} must be a finite number, got {value!r}")
+        check_finite(name, value)
     if not rate_hz > 0:
         raise ValueError(f"rate_hz must be positive, got {rate_hz!r}")
     if out.exists() and not (out.is_dir() and not any(out.iterdir())):
         raise ValueError(f"{out} exists and is not an empty folder; a TUM folder is written into a new one")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
-    try:
-        (tmp / "rgb").mkdir()
-        (tmp / "depth").mkdir()
-        rgb_lines: list[str] = []
-        depth_lines: list[str] = []
-        pose_lines: list[str] = []
-        first: Frame | None = None
-        for k, frame in enumerate(frames):
-            where = f"frame {k}" + (f" ({frame.meta.source})" if frame.meta.source else "")
-            first = same_camera(first, frame, k, "a TUM folder holds")
-            stamp = f"{start + k / rate_hz:.6f}"
-            depth_stamp = f"{start + k / rate_hz + depth_offset:.6f}"
-            _imwrite(tmp / "rgb" / f"{stamp}.png", np.ascontiguousarray(frame.rgb[:, :, ::-1]))
-            _imwrite(tmp / "depth" / f"{depth_stamp}.png", depth_to_units(frame.depth, depth_scale))
-            rgb_lines.append(f"{stamp} rgb/{stamp}.png")
-            depth_lines.append(f"{depth_stamp} depth/{depth_stamp}.png")
-            if frame.pose is not None:
-                pose = np.asarray(frame.pose, dtype=np.float64)
-                _check_rotation(pose, where)
-                values = (*pose[:3, 3], *rotation_to_quaternion(pose[:3, :3]))
-                pose_lines.append(stamp + "".join(f" {v:.9f}" for v in values))
-        if first is None:
-            raise ValueError(f"no frames to write to {out}")
-        fx, fy, cx, cy = first.intrinsics.as_tuple()
-        head = f"# written by write_tum (graphvpr): {len(rgb_lines)} frames at {rate_hz:g} Hz\n"
-        (tmp / RGB_LIST).write_text(
-            f"# color images\n{head}"
-            f"# intrinsics fx,fy,cx,cy at {first.size[0]}x{first.size[1]}: {fx:g},{fy:g},{cx:g},{cy:g} "
-            "(not part of the TUM format: give them with --intrinsics)\n"
-            "# timestamp filename\n" + "".join(line + "\n" for line in rgb_lines),
-            encoding="utf-8",
-        )
-        (tmp / DEPTH_LIST).write_text(
-            f"# depth maps\n{head}# timestamp filename\n" + "".join(line + "\n" for line in depth_lines),
-            encoding="utf-8",
-        )
-        if pose_lines:
-            (tmp / GROUNDTRUTH).write_text(
-                f"# ground truth trajectory\n{head}# timestamp tx ty tz qx qy qz qw\n"
-                + "".join(line + "\n" for line in pose_lines),
-                encoding="utf-8",
-            )
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out
+
+
+def _write_images(
+    folder: Path, frames: Iterable[Frame], start: float, rate_hz: float, depth_offset: float, depth_scale: float
+) -> _Lists:
+    """Write each frame's colour and depth PNGs into ``folder``; the lines of the lists that name them."""
+    lists = _Lists()
+    for k, frame in enumerate(frames):
+        lists.first = same_camera(lists.first, frame, k, "a TUM folder holds")
+        stamp = f"{start + k / rate_hz:.6f}"
+        depth_stamp = f"{start + k / rate_hz + depth_offset:.6f}"
+        _imwrite(folder / "rgb" / f"{stamp}.png", np.ascontiguousarray(frame.rgb[:, :, ::-1]))
+        _imwrite(folder / "depth" / f"{depth_stamp}.png", depth_to_units(frame.depth, depth_scale))
+        lists.rgb.append(f"{stamp} rgb/{stamp}.png")
+        lists.depth.append(f"{depth_stamp} depth/{depth_stamp}.png")
+        if frame.pose is not None:
+            pose = np.asarray(frame.pose, dtype=np.float64)
+            check_rotation(pose, frame_where(k, frame), "; TUM stores a unit quaternion")
+            values = (*pose[:3, 3], *rotation_to_quaternion(pose[:3, :3]))
+            lists.poses.append(stamp + "".join(f" {v:.9f}" for v in values))
+    return lists
+
+
+def _write_lists(folder: Path, lists: _Lists, rate_hz: float) -> None:
+    """``rgb.txt``, ``depth.txt`` and (with any pose) ``groundtruth.txt``, each under a header comment."""
+    assert lists.first is not None
+    fx, fy, cx, cy = lists.first.intrinsics.as_tuple()
+    width, height = lists.first.size
+    head = f"# written by write_tum (graphvpr): {len(lists.rgb)} frames at {rate_hz:g} Hz\n"
+    intrinsics = (
+        f"# intrinsics fx,fy,cx,cy at {width}x{height}: {fx:g},{fy:g},{cx:g},{cy:g} "
+        "(not part of the TUM format: give them with --intrinsics)\n"
+    )
+    files = [
+        (RGB_LIST, f"# color images\n{head}{intrinsics}# timestamp filename\n", lists.rgb),
+        (DEPTH_LIST, f"# depth maps\n{head}# timestamp filename\n", lists.depth),
+        (GROUNDTRUTH, f"# ground truth trajectory\n{head}# timestamp tx ty tz qx qy qz qw\n", lists.poses),
+    ]
+    for name, header, lines in files:
+        if lines:
+            (folder / name).write_text(header + "".join(line + "\n" for line in lines), encoding="utf-8")
 
 
 __all__ = [

@@ -1,4 +1,5 @@
-"""``RosbagDataset``: tiny ROS 2 (sqlite3, MCAP) and ROS 1 bags written here with rosbags' own writers.
+"""``RosbagDataset``: tiny ROS 2 (sqlite3, MCAP) and ROS 1 bags written here with rosbags' own writers (the
+image, camera info and pose messages built by ``RosMessages``, the bag writer's).
 
 Bag ``drive`` (ROS 2, sqlite3): rgb8 colour + 16UC1 depth (depth logged 150 ms late, after the next colour
 image, and one colour image without a depth partner), CameraInfo, a tf chain (world -> base_link dynamic,
@@ -27,10 +28,11 @@ pytest.importorskip("rosbags")
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
-from rosbags.typesys import Stores, get_typestore
 
+from vpr.runtime.frame import Intrinsics
 from vpr.runtime.readers import detect_format, open_dataset
 from vpr.runtime.readers.rosbag import RosbagDataset
+from vpr.runtime.readers.rosbag_write import RosMessages
 
 W, H = 32, 24
 T0 = 1_700_000_000 * 10**9
@@ -72,29 +74,17 @@ class Bag:
     items: list[tuple[int, str, str, Any]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self.ts = get_typestore(Stores.ROS2_HUMBLE if self.ros == 2 else Stores.ROS1_NOETIC)
-        self.T = self.ts.types
+        self.msgs = RosMessages(self.ros)
+        self.ts, self.T = self.msgs.typestore, self.msgs.types
 
     def header(self, ns: int, frame: str) -> Any:
-        stamp = self.T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
-        extra = {"seq": 0} if self.ros == 1 else {}
-        return self.T["std_msgs/msg/Header"](**extra, stamp=stamp, frame_id=frame)
+        return self.msgs.header(ns, frame)
 
     def add(self, topic: str, msgtype: str, msg: Any, log_ns: int) -> None:
         self.items.append((log_ns, topic, msgtype, msg))
 
     def image(self, topic: str, ns: int, encoding: str, pixels: np.ndarray, log_ns: int | None = None) -> None:
-        data = np.ascontiguousarray(pixels)
-        h, w = data.shape[:2]
-        msg = self.T["sensor_msgs/msg/Image"](
-            header=self.header(ns, OPTICAL),
-            height=h,
-            width=w,
-            encoding=encoding,
-            is_bigendian=0,
-            step=data.nbytes // h,
-            data=np.frombuffer(data.tobytes(), dtype=np.uint8),
-        )
+        msg = self.msgs.image(ns, encoding, pixels, OPTICAL)
         self.add(topic, "sensor_msgs/msg/Image", msg, ns if log_ns is None else log_ns)
 
     def compressed(self, topic: str, ns: int, fmt: str, data: bytes) -> None:
@@ -104,36 +94,11 @@ class Bag:
         self.add(topic, "sensor_msgs/msg/CompressedImage", msg, ns)
 
     def info(self, topic: str, ns: int) -> None:
-        fx, fy, cx, cy = K
-        names = ("d", "k", "r", "p") if self.ros == 2 else ("D", "K", "R", "P")
-        arrays = (
-            np.zeros(5),
-            np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1], dtype=np.float64),
-            np.eye(3).ravel(),
-            np.array([fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0], dtype=np.float64),
-        )
-        roi = self.T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-        msg = self.T["sensor_msgs/msg/CameraInfo"](
-            header=self.header(ns, OPTICAL),
-            height=H,
-            width=W,
-            distortion_model="plumb_bob",
-            **dict(zip(names, arrays, strict=True)),
-            binning_x=0,
-            binning_y=0,
-            roi=roi,
-        )
+        msg = self.msgs.camera_info(ns, Intrinsics(*K), (W, H), OPTICAL)
         self.add(topic, "sensor_msgs/msg/CameraInfo", msg, ns)
 
-    def _pose(self, t: tuple[float, ...], q: tuple[float, ...]) -> Any:
-        return self.T["geometry_msgs/msg/Pose"](
-            position=self.T["geometry_msgs/msg/Point"](x=t[0], y=t[1], z=t[2]),
-            orientation=self.T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
-        )
-
     def pose_stamped(self, topic: str, ns: int, t: tuple[float, ...], q: tuple[float, ...]) -> None:
-        msg = self.T["geometry_msgs/msg/PoseStamped"](header=self.header(ns, "map"), pose=self._pose(t, q))
-        self.add(topic, "geometry_msgs/msg/PoseStamped", msg, ns)
+        self.add(topic, "geometry_msgs/msg/PoseStamped", self.msgs.pose_stamped(ns, t, q, "map"), ns)
 
     def odometry(self, topic: str, ns: int, t: tuple[float, ...], q: tuple[float, ...]) -> None:
         cov = np.zeros(36)
@@ -141,7 +106,7 @@ class Bag:
         msg = self.T["nav_msgs/msg/Odometry"](
             header=self.header(ns, "odom"),
             child_frame_id=OPTICAL,
-            pose=self.T["geometry_msgs/msg/PoseWithCovariance"](pose=self._pose(t, q), covariance=cov),
+            pose=self.T["geometry_msgs/msg/PoseWithCovariance"](pose=self.msgs.pose(t, q), covariance=cov),
             twist=self.T["geometry_msgs/msg/TwistWithCovariance"](
                 twist=self.T["geometry_msgs/msg/Twist"](linear=vec(x=0, y=0, z=0), angular=vec(x=0, y=0, z=0)),
                 covariance=cov,
@@ -167,17 +132,15 @@ class Bag:
     def write(self) -> Path:
         if self.ros == 1:
             writer: Any = Writer1(self.path)
-            serialize = self.ts.serialize_ros1
         else:
             plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
             writer = Writer2(self.path, version=9, storage_plugin=plugin)
-            serialize = self.ts.serialize_cdr
         conns: dict[str, Any] = {}
         with writer:
             for log_ns, topic, msgtype, msg in sorted(self.items, key=lambda x: x[0]):
                 if topic not in conns:
                     conns[topic] = writer.add_connection(topic, msgtype, typestore=self.ts)
-                writer.write(conns[topic], log_ns, serialize(msg, msgtype))
+                writer.write(conns[topic], log_ns, self.msgs.serialize(msg, msgtype))
         return self.path
 
 
@@ -506,9 +469,7 @@ def test_colour_stamps_out_of_order_or_repeated_are_refused(tmp_path: Path, stam
 def test_pose_stamps_going_back_are_refused(tmp_path: Path) -> None:
     bag = _frames_bag(tmp_path / "bag", 2, (0, 100, 200))
     for n, ms in enumerate((0, 200, 150)):  # logged in order, stamped out of order
-        msg = bag.T["geometry_msgs/msg/PoseStamped"](
-            header=bag.header(T0 + ms * MS, "map"), pose=bag._pose((float(n), 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
-        )
+        msg = bag.msgs.pose_stamped(T0 + ms * MS, (float(n), 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
         bag.add("/pose", "geometry_msgs/msg/PoseStamped", msg, T0 + 100 * MS * n + 2 * MS)
     path = bag.write()
     with pytest.raises(ValueError, match=r"on /pose, the header stamp \S+ of message 3 is earlier than the one"):

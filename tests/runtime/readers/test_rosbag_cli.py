@@ -1,9 +1,9 @@
 """The ROS bag reader options of the command lines (issue 15, items 1 and 3): ``--rgb-topic``,
 ``--depth-topic``, ``--info-topic``, ``--pose-topic``, ``--world-frame``, ``--camera-frame``, ``--sync-ms``,
 ``--intrinsics`` and ``--every`` reach ``RosbagDataset`` (``reader_kwargs``), and a ROS bag flag on a TUM
-folder is an error naming the format. The bag is written here with rosbags' own writer: two colour
-cameras (so the colour topic must be named), one depth topic, CameraInfo, a PoseStamped topic and a tf
-chain ``world -> base_link -> camera_a_optical_frame``."""
+folder is an error naming the format. The bag is written here with rosbags' own writer (messages built by
+``RosMessages``): two colour cameras (so the colour topic must be named), one depth topic, CameraInfo, a
+PoseStamped topic and a tf chain ``world -> base_link -> camera_a_optical_frame``."""
 
 from __future__ import annotations
 
@@ -16,12 +16,12 @@ import pytest
 pytest.importorskip("rosbags")
 
 from rosbags.rosbag2 import Writer
-from rosbags.typesys import Stores, get_typestore
 
 from vpr.runtime.frame import Frame, FrameMeta, Intrinsics
 from vpr.runtime.readers import open_frames, reader_kwargs
 from vpr.runtime.readers.cli import main
 from vpr.runtime.readers.rosbag import RosbagDataset
+from vpr.runtime.readers.rosbag_write import RosMessages
 from vpr.runtime.readers.tum import write_tum
 
 W, H = 8, 6
@@ -32,35 +32,15 @@ OPTICAL = "camera_a_optical_frame"
 
 
 def write_bag(path: Path) -> Path:
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    T = ts.types
-
-    def header(ns: int, frame: str) -> Any:
-        return T["std_msgs/msg/Header"](
-            stamp=T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9), frame_id=frame
-        )
+    msgs = RosMessages(2)
+    T = msgs.types
 
     def image(ns: int, encoding: str, pixels: np.ndarray) -> Any:
-        data = np.ascontiguousarray(pixels)
-        return T["sensor_msgs/msg/Image"](
-            header=header(ns, OPTICAL),
-            height=H,
-            width=W,
-            encoding=encoding,
-            is_bigendian=0,
-            step=data.nbytes // H,
-            data=np.frombuffer(data.tobytes(), dtype=np.uint8),
-        )
-
-    def pose(t: tuple[float, float, float]) -> Any:
-        return T["geometry_msgs/msg/Pose"](
-            position=T["geometry_msgs/msg/Point"](x=t[0], y=t[1], z=t[2]),
-            orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
-        )
+        return msgs.image(ns, encoding, pixels, OPTICAL)
 
     def tf(ns: int, parent: str, child: str, t: tuple[float, float, float]) -> Any:
         stamped = T["geometry_msgs/msg/TransformStamped"](
-            header=header(ns, parent),
+            header=msgs.header(ns, parent),
             child_frame_id=child,
             transform=T["geometry_msgs/msg/Transform"](
                 translation=T["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
@@ -69,20 +49,7 @@ def write_bag(path: Path) -> Path:
         )
         return T["tf2_msgs/msg/TFMessage"](transforms=[stamped])
 
-    k = np.array([10.0, 0, 4.0, 0, 11.0, 3.0, 0, 0, 1])
-    info = T["sensor_msgs/msg/CameraInfo"](
-        header=header(T0, OPTICAL),
-        height=H,
-        width=W,
-        distortion_model="plumb_bob",
-        d=np.zeros(5),
-        k=k,
-        r=np.eye(3).ravel(),
-        p=np.array([10.0, 0, 4.0, 0, 0, 11.0, 3.0, 0, 0, 0, 1, 0]),
-        binning_x=0,
-        binning_y=0,
-        roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
-    )
+    info = msgs.camera_info(T0, Intrinsics(10.0, 11.0, 4.0, 3.0), (W, H), OPTICAL)
     rng = np.random.default_rng(0)
     items: list[tuple[int, str, str, Any]] = [(T0, "/camera_a/color/camera_info", "sensor_msgs/msg/CameraInfo", info)]
     items.append((T0, "/tf_static", "tf2_msgs/msg/TFMessage", tf(T0, "base_link", OPTICAL, (0.0, 0.0, 1.0))))
@@ -93,15 +60,15 @@ def write_bag(path: Path) -> Path:
             items.append((ns, f"/camera_{cam}/color/image_raw", "sensor_msgs/msg/Image", image(ns, "rgb8", rgb)))
         depth = np.full((H, W), 1000 + i, dtype=np.uint16)
         items.append((ns + 5 * 10**6, "/depth", "sensor_msgs/msg/Image", image(ns + 5 * 10**6, "16UC1", depth)))
-        msg = T["geometry_msgs/msg/PoseStamped"](header=header(ns, "map"), pose=pose((float(i), 0.0, 0.0)))
+        msg = msgs.pose_stamped(ns, (float(i), 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), "map")
         items.append((ns, "/pose", "geometry_msgs/msg/PoseStamped", msg))
         items.append((ns, "/tf", "tf2_msgs/msg/TFMessage", tf(ns, "world", "base_link", (0.0, float(2 * i), 0.0))))
     conns: dict[str, Any] = {}
     with Writer(path, version=9) as writer:
         for ns, topic, msgtype, msg in sorted(items, key=lambda x: x[0]):
             if topic not in conns:
-                conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
-            writer.write(conns[topic], ns, ts.serialize_cdr(msg, msgtype))
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=msgs.typestore)
+            writer.write(conns[topic], ns, msgs.serialize(msg, msgtype))
     return path
 
 

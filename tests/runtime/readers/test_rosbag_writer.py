@@ -14,7 +14,8 @@ pytest.importorskip("rosbags")
 from vpr.runtime.frame import Frame, FrameMeta, Intrinsics
 from vpr.runtime.readers import detect_format, open_dataset
 from vpr.runtime.readers.cli import main
-from vpr.runtime.readers.rosbag import WRITE_TOPICS, RosbagDataset, write_rosbag1, write_rosbag2
+from vpr.runtime.readers.rosbag import RosbagDataset
+from vpr.runtime.readers.rosbag_write import WRITE_TOPICS, write_rosbag1, write_rosbag2
 
 START = 1_000_000_000.0
 
