@@ -45,6 +45,7 @@ import json
 import math
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -57,7 +58,7 @@ from vpr.runtime.metrics import PoseTolerance, PRCurve, pose_distances, pr_curve
 from vpr.runtime.placedb import DTYPES, PlaceDB
 from vpr.runtime.readers import Dataset, open_dataset, open_frames
 from vpr.runtime.readers.cli import add_filter_arguments, add_reader_arguments, filter_values, with_reader_options
-from vpr.runtime.recognizer import LABEL_SOURCES, STAGES, Recognizer
+from vpr.runtime.recognizer import LABEL_SOURCES, STAGES, Recognition, Recognizer
 from vpr.runtime.segmenter import Segmenter
 
 PROG = "vpr-db"
@@ -192,6 +193,7 @@ def build_db(
 
 
 LOCALISED = ((0.5, 5.0), (1.0, 10.0), (5.0, 20.0))  # (metres, degrees) bounds of the localised@ metrics
+_NAN_POSE = np.full((4, 4), np.nan)  # a match without a pose: never within a pose tolerance
 
 
 def _pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -286,67 +288,109 @@ def evaluate_recognizer(
         raise ValueError(f"unknown ground truth {truth!r}; valid: place, pose")
     tolerance = PoseTolerance() if tolerance is None else tolerance
     by_pose = truth == "pose"
-    verify = rec.verify_config is not None
-    places = rec.db
-    hits, top1, query_places, has_match, errors, localised = [], [], [], [], [], []
-    verified = left_out = 0
-    timings: dict[str, list[float]] = {s: [] for s in (*STAGES, "total")}
-    drawn = 0
-    nan_pose = np.full((4, 4), np.nan)
+    tally = _Tally()
     for frame in tqdm(ds, total=len(ds), desc="querying", unit="frame", disable=not progress):
         if (frame.pose is None) if by_pose else (frame.meta.place < 0):
-            left_out += 1
+            tally.left_out += 1
             continue
-        stream = f"{frame.meta.sequence}/{frame.meta.camera}" if streams else None
-        r = rec.recognize(frame, stream=stream)
+        r = rec.recognize(frame, stream=f"{frame.meta.sequence}/{frame.meta.camera}" if streams else None)
+        tally.add(rec, r, frame, _right_matches(rec, r, frame, tolerance if by_pose else None, max(ks)))
         if by_pose:
-            entry_poses = np.array([nan_pose if m.pose is None else m.pose for m in r.matches]).reshape(-1, 4, 4)
-            ranked = tolerance.within(frame.pose, entry_poses).tolist()
-            has_match.append(bool(tolerance.within(frame.pose, places.poses).any()))
-        else:
-            ranked = [m.place == frame.meta.place for m in r.matches]
-        ranked += [False] * (max(ks) - len(ranked))
-        if verify:
-            if not by_pose:
-                ranked[0] = r.place == frame.meta.place  # the recognised place, from the pose where it has one
-            ranked = [ranked[0] or h for h in ranked]
-        hits.append(ranked)
-        if not verify:
-            top1.append(r.matches[0].similarity)
-        elif r.confidence is not None:
-            top1.append(r.confidence)
-        else:
-            top1.append(rec.verify_config.rank_key(r.verifications[0].support, r.matches[0].similarity))
-        query_places.append(frame.meta.place)
-        verified += r.verified
+            tally.has_match.append(bool(tolerance.within(frame.pose, rec.db.poses).any()))
+        if viz is not None and tally.drawn < viz_count and rec.verify_config is not None:
+            _draw(Path(viz) / f"query-{tally.drawn:03d}.png", frame, r, whole or ds)
+            tally.drawn += 1
+    return _metrics(tally, rec, ks, streams, truth, tolerance)
+
+
+@dataclass
+class _Tally:
+    """What ``evaluate_recognizer`` collects query by query."""
+
+    hits: list[list[bool]] = field(default_factory=list)  # which of the top max(ks) are right
+    top1: list[float] = field(default_factory=list)  # the score the PR curve thresholds
+    query_places: list[int] = field(default_factory=list)
+    has_match: list[bool] = field(default_factory=list)  # pose truth: some entry is within the tolerance
+    errors: list[tuple[float, float]] = field(default_factory=list)  # of verified best matches
+    localised: list[list[bool]] = field(default_factory=list)  # within each of LOCALISED's bounds
+    timings: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in (*STAGES, "total")})
+    verified: int = 0
+    left_out: int = 0
+    drawn: int = 0
+
+    def add(self, rec: Recognizer, r: Recognition, frame: Frame, ranked: list[bool]) -> None:
+        """Count one query's result ``r`` for ``frame``, ``ranked`` saying which of its matches are right."""
+        self.hits.append(ranked)
+        self.top1.append(_top1_score(rec, r))
+        self.query_places.append(frame.meta.place)
+        self.verified += r.verified
         err = _pose_error(r.pose, frame.pose) if r.pose is not None and frame.pose is not None else None
         if r.verified and err is not None:
-            errors.append(err)
-        localised.append([err is not None and err[0] <= m and err[1] <= d for m, d in LOCALISED])
+            self.errors.append(err)
+        self.localised.append([err is not None and err[0] <= m and err[1] <= d for m, d in LOCALISED])
         for s, v in r.timings_ms.items():
-            timings[s].append(v)
-        if viz is not None and drawn < viz_count and verify:
-            from vpr.runtime.viz import draw_match, find_frame, title_for
+            self.timings[s].append(v)
 
-            mf = find_frame(whole or ds, r.matches[0].metadata)
-            out_png = Path(viz) / f"query-{drawn:03d}.png"
-            draw_match(out_png, frame.rgb, r.details_json(), None if mf is None else mf.rgb, title_for(r.to_json()))
-            drawn += 1
-    if not hits:
+
+def _right_matches(
+    rec: Recognizer, r: Recognition, frame: Frame, tolerance: PoseTolerance | None, k: int
+) -> list[bool]:
+    """Which of ``r``'s ranked matches are right (padded to ``k``): within ``tolerance`` of the query's pose
+    (pose truth) or of its place (``tolerance`` None). With verification the recognised place (from the pose
+    where it has one) replaces the first match's, and a right first match counts for every K."""
+    if tolerance is not None:
+        entry_poses = np.array([_NAN_POSE if m.pose is None else m.pose for m in r.matches]).reshape(-1, 4, 4)
+        ranked = tolerance.within(frame.pose, entry_poses).tolist()
+    else:
+        ranked = [m.place == frame.meta.place for m in r.matches]
+    ranked += [False] * (k - len(ranked))
+    if rec.verify_config is not None:
+        if tolerance is None:
+            ranked[0] = r.place == frame.meta.place
+        ranked = [ranked[0] or h for h in ranked]
+    return ranked
+
+
+def _top1_score(rec: Recognizer, r: Recognition) -> float:
+    """The score the PR curve thresholds: the best match's similarity without verification, else the
+    confidence (the re-ranking key for a model without the calibration)."""
+    if rec.verify_config is None:
+        return r.matches[0].similarity
+    if r.confidence is not None:
+        return r.confidence
+    return rec.verify_config.rank_key(r.verifications[0].support, r.matches[0].similarity)
+
+
+def _draw(out_png: Path, frame: Frame, r: Recognition, whole: Dataset) -> None:
+    """Draw the query ``frame`` with its best match (found in ``whole`` where it is) into ``out_png``."""
+    from vpr.runtime.viz import draw_match, find_frame, title_for
+
+    mf = find_frame(whole, r.matches[0].metadata)
+    draw_match(out_png, frame.rgb, r.details_json(), None if mf is None else mf.rgb, title_for(r.to_json()))
+
+
+def _metrics(
+    t: _Tally, rec: Recognizer, ks: tuple[int, ...], streams: bool, truth: str, tolerance: PoseTolerance
+) -> tuple[dict, PRCurve]:
+    """``evaluate_recognizer``'s metrics and PR curve from what it collected."""
+    by_pose = truth == "pose"
+    places = rec.db
+    if not t.hits:
         what = "a pose" if by_pose else "a place label"
-        raise ValueError(f"none of the {left_out} query frames has {what}; nothing to evaluate")
-    hit = np.array(hits)
-    has_match = np.array(has_match, bool) if by_pose else np.isin(query_places, places.places)
+        raise ValueError(f"none of the {t.left_out} query frames has {what}; nothing to evaluate")
+    hit = np.array(t.hits)
+    has_match = np.array(t.has_match, bool) if by_pose else np.isin(t.query_places, places.places)
     if by_pose and not has_match.any():
         raise ValueError(
-            f"no database entry is within {tolerance.describe()} of any of the {len(hits)} queries' poses "
+            f"no database entry is within {tolerance.describe()} of any of the {len(t.hits)} queries' poses "
             f"({int(places.has_pose.sum())} of {len(places)} entries have a pose): are the map and the "
             "queries in the same world frame?"
         )
-    curve = pr_curve(np.array(top1), hit[:, 0], has_match)
+    curve = pr_curve(np.array(t.top1), hit[:, 0], has_match)
+    verify = rec.verify_config is not None
     out: dict = {f"recall@{k}": float(hit[:, :k].any(axis=1).mean()) for k in ks}
-    err = np.array(errors).reshape(-1, 2)
-    loc = np.array(localised).reshape(-1, len(LOCALISED))
+    err = np.array(t.errors).reshape(-1, 2)
+    loc = np.array(t.localised).reshape(-1, len(LOCALISED))
     out |= {
         "pr_auc": curve.auc,
         "recall@100%precision": curve.recall_at_100_precision,
@@ -354,15 +398,15 @@ def evaluate_recognizer(
         "pose_error_m_median": float(np.median(err[:, 0])) if len(err) else None,
         "pose_error_deg_median": float(np.median(err[:, 1])) if len(err) else None,
         **{f"localised@{m:g}m{d:g}deg": float(loc[:, i].mean()) for i, (m, d) in enumerate(LOCALISED)},
-        "verified": verified / len(hits),
+        "verified": t.verified / len(t.hits),
         "verification": verify,
         "streams": streams,
         "confidence_calibrated": verify and rec.confidence_model is not None,
         "truth": truth,
         "tolerance_m": tolerance.metres if by_pose else None,
         "tolerance_deg": tolerance.degrees if by_pose else None,
-        "queries": len(hits),
-        "queries_left_out": left_out,
+        "queries": len(t.hits),
+        "queries_left_out": t.left_out,
         "queries_with_place_in_db": int(has_match.sum()),
         "database_entries": len(places),
         "database_places": len(np.unique(places.places)),
@@ -370,7 +414,7 @@ def evaluate_recognizer(
         "model_id": rec.embedder.model_id,
         "segmenter_id": None if rec.segmenter is None else rec.segmenter.info.model_id,
     }
-    for s, v in timings.items():
+    for s, v in t.timings.items():
         out[f"{s}_ms_median"] = float(np.median(v))
         out[f"{s}_ms_p95"] = float(np.percentile(v, 95))
     return out, curve

@@ -2,10 +2,9 @@
 
 A ``PlaceDB`` holds one L2-normalised embedding per enrolled frame (an *entry*), with the entry's place
 id, an optional camera-to-world pose and a small JSON metadata dict. Queries are exact brute-force
-cosine search (a float32 matrix product, ``argpartition`` for the top k, the few candidates re-scored in
-float64 so results are reproducible and ties go to the lower row). On one core this runs at the speed of
-faiss' ``IndexFlatIP`` from about 100k entries on (a fixed ~0.1 ms per query more below that) and faster for
-batches; see bench/placedb.py. It needs nothing beyond numpy.
+cosine search (``vpr.runtime.placedb_search``: a float32 matrix product, ``argpartition`` for the top k, the
+few candidates re-scored in float64 so results are reproducible and ties go to the lower row; bench/placedb.py
+measures it against faiss). It needs nothing beyond numpy.
 
 Rows and entry ids: a *row* is the position of an entry in the current arrays (``query_batch`` returns
 rows, ``db.places[rows]`` looks them up); rows shift when entries are removed. An *entry id* is
@@ -18,35 +17,17 @@ checks a query against. Entries enrolled without it (and every entry of a versio
 *unverifiable*: they are still found by embedding, and ``Recognizer`` reports them as such.
 
 File format (``save``/``load``): an uncompressed ``.npz`` without pickles, ``format="graphvpr-places"``,
-``format_version=2`` (version 1, the same without the ``struct_*`` arrays, still loads):
-
-    format, model_id, dtype   0-d unicode arrays
-    format_version, dim, next_id   0-d int64
-    embeddings    [N, dim] in the storage dtype (float32 or float16), unit rows
-    places        [N] int64, non-negative
-    entry_ids     [N] int64, strictly increasing, all < next_id
-    pose_rows     [M] int64, the rows that have a pose, strictly increasing
-    poses         [M, 4, 4] float64 camera-to-world
-    metadata_json [bytes] uint8, the UTF-8 JSON list of the N metadata dicts
-    struct_counts [N] int32, each entry's number of blobs; -1 for an entry without structure
-    struct_image_size [N, 2] int32, (width, height) of each entry's frame (0 without structure)
-    struct_labels [T] uint8, struct_xyz [T, 3] float32 (NaN: no depth), struct_areas [T] int32,
-    struct_boxes [T, 4] int16: the T = sum of the non-negative counts blobs, entry after entry
+version 2 (version 1, without scene structure, still loads); its arrays are listed in
+``vpr.runtime.placedb_format``.
 
 Not thread-safe: guard a database shared between threads with a lock.
 """
 
 from __future__ import annotations
 
-import contextlib
 import copy
-import errno
-import json
 import math
 import os
-import tempfile
-import zipfile
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,27 +35,43 @@ from typing import Any
 
 import numpy as np
 
+from vpr.runtime.files import atomic_path
+from vpr.runtime.placedb_format import (
+    Entries,
+    check_header,
+    pack,
+    read_arrays,
+    scalar_int,
+    scalar_str,
+    unpack,
+)
+from vpr.runtime.placedb_inputs import (
+    as_float_array,
+    as_int_array,
+    check_embeddings,
+    check_metadata,
+    check_places,
+    check_poses,
+    check_structures,
+    normalise,
+)
+from vpr.runtime.placedb_search import search
 from vpr.runtime.verify import Structure
 
-FORMAT_NAME = "graphvpr-places"
-FORMAT_VERSION = 2
-SUPPORTED_VERSIONS = (1, 2)
-STRUCT_KEYS = ("struct_counts", "struct_image_size", "struct_labels", "struct_xyz", "struct_areas", "struct_boxes")
-#: The dtype each ``Structure`` array is stored in (``places.npz`` and the service's journal).
-STRUCT_DTYPES = {
-    "labels": np.dtype(np.uint8),
-    "xyz": np.dtype(np.float32),
-    "areas": np.dtype(np.int32),
-    "boxes": np.dtype(np.int16),
-}
-_STRUCT_ROW = {"labels": (), "xyz": (3,), "areas": (), "boxes": (4,)}  # the shape of one blob's row
 DTYPES = ("float32", "float16")
-
-# query_batch scores queries in blocks so the [block, N] score matrix stays below this many floats (64 MB).
-_SCORE_BLOCK = 1 << 24
-# Stored rows are unit vectors; a file whose rows are further off than this was not written by PlaceDB.
-_NORM_TOLERANCE = {"float32": 1e-4, "float16": 1e-2}
 _MIN_CAPACITY = 16
+
+
+def _live_rows(attr: str, doc: str) -> property:
+    """A property: a read-only view of the live rows (the first ``len(db)``) of the capacity array ``attr``.
+    Adds write past them and removes replace the arrays, so a view handed out stays a valid snapshot."""
+
+    def get(db: PlaceDB) -> np.ndarray:
+        v = getattr(db, attr)[: db._n].view()
+        v.flags.writeable = False
+        return v
+
+    return property(get, doc=doc)
 
 
 class UnknownEntryError(ValueError):
@@ -133,9 +130,9 @@ class PlaceDB:
         self._meta: list[dict] = []
         self._struct: list[Structure | None] = []
         # float16 storage only: a float32 copy of _emb searched by queries, made on the first query and then
-        # kept up to date by add (dropped by remove). Converting float16 on every query instead (chunked) was
-        # 5x slower than searching the cached copy (100k x 256: 32 ms vs 6.5 ms on one core), at the price
-        # of the float32 copy's memory while the database is being queried.
+        # kept up to date by add (dropped by remove). Converting float16 on every query instead (chunked) is
+        # slower than searching the cached copy (bench/placedb.py), at the price of the float32 copy's memory
+        # while the database is being queried.
         self._search32: np.ndarray | None = None
         # place_at's index of the rows with a pose: (rows, camera positions [M, 3], places), made by its first
         # call after a change and dropped by add, remove and load
@@ -174,26 +171,16 @@ class PlaceDB:
             f"dtype={self._dtype!r}, model_id={self._model_id!r})"
         )
 
-    @property
-    def embeddings(self) -> np.ndarray:
-        """[N, D] unit embeddings in the storage dtype (a read-only view; it stays valid, as a snapshot,
-        after later adds and removes)."""
-        return _readonly(self._emb[: self._n])
-
-    @property
-    def places(self) -> np.ndarray:
-        """[N] int64 place id of each row (read-only view)."""
-        return _readonly(self._places[: self._n])
-
-    @property
-    def entry_ids(self) -> np.ndarray:
-        """[N] int64 entry id of each row, ascending (read-only view)."""
-        return _readonly(self._ids[: self._n])
-
-    @property
-    def poses(self) -> np.ndarray:
-        """[N, 4, 4] float64 camera-to-world poses, all-NaN for entries without one (read-only view)."""
-        return _readonly(self._poses[: self._n])
+    embeddings = _live_rows(
+        "_emb",
+        "[N, D] unit embeddings in the storage dtype (a read-only view; it stays valid, as a snapshot, after "
+        "later adds and removes).",
+    )
+    places = _live_rows("_places", "[N] int64 place id of each row (read-only view).")
+    entry_ids = _live_rows("_ids", "[N] int64 entry id of each row, ascending (read-only view).")
+    poses = _live_rows(
+        "_poses", "[N, 4, 4] float64 camera-to-world poses, all-NaN for entries without one (read-only view)."
+    )
 
     @property
     def has_pose(self) -> np.ndarray:
@@ -276,7 +263,7 @@ class PlaceDB:
         """The map at a world position: ``(row, place, margin_m)`` of the entry whose camera was nearest to
         ``position`` [3], with ``margin_m`` the distance to the nearest entry of another place minus the
         distance to that entry (inf if the database holds one place); None if no entry has a pose."""
-        p = _as_float_array(position, "position")
+        p = as_float_array(position, "position")
         if p.shape != (3,) or not np.isfinite(p).all():
             raise ValueError(f"position must be 3 finite numbers, got {p.shape}")
         if self._posed is None:
@@ -312,43 +299,18 @@ class PlaceDB:
             metadata: None or N JSON-serialisable dicts. They are stored as their JSON round trip (a copy:
                 tuples become lists, non-string keys strings), so they come back from a file unchanged.
             structures: None or N items, each a ``Structure`` (what verification checks) or None; stored in
-                ``STRUCT_DTYPES`` (``canonical_structure``).
+                ``placedb_format.STRUCT_DTYPES`` (``placedb_format.canonical_structure``).
 
         Raises:
             ValueError: if any input is invalid; the database is then unchanged.
         """
-        emb = _as_float_array(embeddings, "embeddings")
-        single = emb.ndim == 1
-        if single:
-            emb = emb[None, :]
-        if emb.ndim != 2:
-            raise ValueError(f"embeddings must be [N, {self._dim}] or [{self._dim}], got shape {emb.shape}")
-        if emb.shape[1] != self._dim:
-            raise ValueError(f"embedding dimension {emb.shape[1]} does not match the database dimension {self._dim}")
-        n = emb.shape[0]
-        unit = _normalise(emb, "embeddings", "row").astype(self._dtype)
-
-        pl = as_int_array(places, "places")
-        if single and pl.ndim == 0:
-            pl = pl[None]
-        if pl.shape != (n,):
-            raise ValueError(f"places must be [{n}] (one per embedding), got shape {pl.shape}")
-        if n and pl.min() < 0:
-            raise ValueError(f"places must be non-negative, got {int(pl.min())}")
-
-        pose_arr = self._check_poses(poses, n, single)
-        meta = self._check_metadata(metadata, n)
-        if structures is None:
-            structs: list[Structure | None] = [None] * n
-        else:
-            structs = list(structures)
-            if len(structs) != n:
-                raise ValueError(f"structures must be {n} items, each a Structure or None, got {len(structs)}")
-            for i, x in enumerate(structs):
-                try:
-                    structs[i] = None if x is None else canonical_structure(x)
-                except ValueError as exc:
-                    raise ValueError(f"structures[{i}]: {exc}") from None
+        emb, single = check_embeddings(embeddings, self._dim)
+        n = len(emb)
+        unit = emb.astype(self._dtype)
+        pl = check_places(places, n, single)
+        pose_arr = check_poses(poses, n, single)
+        meta = check_metadata(metadata, n, self._next_id)
+        structs = check_structures(structures, n)
 
         # All validated: now change the database.
         self._reserve(self._n + n)
@@ -399,7 +361,7 @@ class PlaceDB:
 
     def query(self, embedding: Any, k: int = 5) -> list[Match]:
         """The ``k`` best matches of one [D] query vector, best first (fewer if the database is smaller)."""
-        q = _as_float_array(embedding, "query embedding")
+        q = as_float_array(embedding, "query embedding")
         if q.ndim != 1:
             raise ValueError(f"query takes one [{self._dim}] vector, got shape {q.shape}; use query_batch")
         rows, sims = self.query_batch(q[None, :], k)
@@ -415,29 +377,15 @@ class PlaceDB:
         """
         if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
             raise ValueError(f"k must be an integer >= 1, got {k!r}")
-        q = _as_float_array(embeddings, "query embeddings")
+        q = as_float_array(embeddings, "query embeddings")
         if q.ndim != 2:
             raise ValueError(f"query_batch takes [Q, {self._dim}] vectors, got shape {q.shape}")
         if q.shape[1] != self._dim:
             raise ValueError(f"query dimension {q.shape[1]} does not match the database dimension {self._dim}")
-        unit = _normalise(q, "query embeddings", "query")
+        unit = normalise(q, "query embeddings", "query")
         if self._n == 0:
             raise ValueError("the place database is empty")
-        q32 = unit.astype(np.float32)
-        mat = self._search_matrix()
-        kk = min(int(k), self._n)
-        nq = len(q32)
-        rows = np.empty((nq, kk), dtype=np.int64)
-        sims = np.empty((nq, kk), dtype=np.float32)
-        if nq == 1:  # matrix-vector product: the single-query path the runtime takes per frame
-            rows[:], sims[:] = _top_k(mat, (mat @ q32[0])[None, :], unit, kk)
-        else:
-            block = max(1, _SCORE_BLOCK // self._n)
-            for s in range(0, nq, block):
-                b = slice(s, s + block)
-                rows[b], sims[b] = _top_k(mat, q32[b] @ mat.T, unit[b], kk)
-        np.clip(sims, -1.0, 1.0, out=sims)
-        return rows, sims
+        return search(self._search_matrix(), unit, min(int(k), self._n))
 
     # ------------------------------------------------------------------ files
 
@@ -449,43 +397,12 @@ class PlaceDB:
         if path.is_dir():
             raise ValueError(f"{path} is a folder; give a file path such as {path / 'places.npz'}")
         n = self._n
-        has_pose = self.has_pose
-        arrays = {
-            "format": np.array(FORMAT_NAME),
-            "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
-            "model_id": np.array(self._model_id),
-            "dim": np.array(self._dim, dtype=np.int64),
-            "dtype": np.array(self._dtype),
-            "embeddings": self._emb[:n],
-            "places": self._places[:n],
-            "entry_ids": self._ids[:n],
-            "pose_rows": np.flatnonzero(has_pose).astype(np.int64),
-            "poses": self._poses[:n][has_pose],
-            "metadata_json": np.frombuffer(json.dumps(self._meta).encode("utf-8"), dtype=np.uint8),
-            "next_id": np.array(self._next_id, dtype=np.int64),
-            **_pack_structures(self._struct),
-        }
-        assert all(a.dtype.kind in "biufU" for a in arrays.values()), "np.savez must not need pickles"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        mode = path.stat().st_mode & 0o7777 if path.exists() else 0o666 & ~_umask()
-        tmp: str | None = None
-        try:
-            with tempfile.NamedTemporaryFile(
-                dir=path.parent, prefix=f".{path.name}.", suffix=".tmp", delete=False
-            ) as f:
-                tmp = f.name
-                np.savez(f, **arrays)
-                f.flush()
-                if hasattr(os, "fchmod"):  # temp files are 0600; give the file the mode it would have had
-                    os.fchmod(f.fileno(), mode)
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-            tmp = None
-        finally:
-            if tmp is not None:
-                with contextlib.suppress(OSError):
-                    os.unlink(tmp)
-        fsync_dir(path.parent)
+        entries = Entries(
+            self._emb[:n], self._places[:n], self._ids[:n], self._poses[:n], self._meta, self._struct, self._next_id
+        )
+        arrays = pack(self._model_id, entries)
+        with atomic_path(path, suffix=".npz", durable=True) as tmp:
+            np.savez(tmp, **arrays)
         self._path = path
         self._file_bytes = path.stat().st_size
         return path
@@ -504,46 +421,19 @@ class PlaceDB:
             raise FileNotFoundError(f"place database not found: {path}")
         if path.is_dir():
             raise ValueError(f"{path} is a folder, not a place database file")
-        arrays: dict[str, np.ndarray] | None = None
-        try:
-            loaded = np.load(path, allow_pickle=False)
-            if isinstance(loaded, np.lib.npyio.NpzFile):  # else a .npy file: np.load returned one array
-                with loaded:
-                    arrays = {key: loaded[key] for key in loaded.files}
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
-            if isinstance(exc, OSError) and exc.errno == errno.EINVAL:  # a seek outside the file
-                why = "its zip directory (at the end of the file) is damaged: it points outside the file"
-            else:
-                why = str(exc) or type(exc).__name__
-            raise ValueError(
-                f"{path} ({path.stat().st_size} bytes) is not a readable place database, truncated or corrupt: "
-                f"{why}. Restore it from a backup or rebuild it with vpr-db build"
-            ) from None
-        if arrays is None:
-            raise ValueError(f"{path} is a single .npy array, not a {FORMAT_NAME!r} place database (.npz)")
-
-        fmt = arrays.get("format")
-        fmt_s = str(fmt) if fmt is not None and fmt.ndim == 0 and fmt.dtype.kind == "U" else None
-        if fmt_s != FORMAT_NAME:
-            found = f"its format is {fmt_s!r}" if fmt_s else f"it has no format field (arrays: {sorted(arrays)})"
-            raise ValueError(f"{path} is not a {FORMAT_NAME!r} place database: {found}")
-        version = _scalar_int(arrays, "format_version", path)
-        if version not in SUPPORTED_VERSIONS:
-            raise ValueError(
-                f"{path} has format_version {version}; this reader supports "
-                f"{', '.join(str(v) for v in SUPPORTED_VERSIONS)}"
-            )
-        built_with = _scalar_str(arrays, "model_id", path)
+        arrays = read_arrays(path)
+        version = check_header(arrays, path)
+        built_with = scalar_str(arrays, "model_id", path)
         if model_id is not None and built_with != model_id:
             raise ValueError(
                 f"{path} was built with model {built_with}, but the model in use is {model_id}; "
                 "rebuild it with vpr-db build"
             )
         try:
-            db = cls(_scalar_int(arrays, "dim", path), built_with, _scalar_str(arrays, "dtype", path))
+            db = cls(scalar_int(arrays, "dim", path), built_with, scalar_str(arrays, "dtype", path))
         except ValueError as exc:
             raise ValueError(f"{path} is inconsistent: {exc}") from None
-        db._fill_from_file(arrays, path)
+        db._take(unpack(arrays, path, db.dim, db.dtype, version))
         db._path = path
         db._file_bytes = path.stat().st_size
         return db
@@ -582,11 +472,11 @@ class PlaceDB:
         places = np.empty(new_cap, dtype=np.int64)
         ids = np.empty(new_cap, dtype=np.int64)
         poses = np.full((new_cap, 4, 4), np.nan)
-        search = None if self._search32 is None else np.empty((new_cap, self._dim), dtype=np.float32)
+        search32 = None if self._search32 is None else np.empty((new_cap, self._dim), dtype=np.float32)
         emb[:n], places[:n], ids[:n], poses[:n] = self._emb[:n], self._places[:n], self._ids[:n], self._poses[:n]
-        if search is not None:
-            search[:n] = self._search32[:n]
-        self._emb, self._places, self._ids, self._poses, self._search32 = emb, places, ids, poses, search
+        if search32 is not None:
+            search32[:n] = self._search32[:n]
+        self._emb, self._places, self._ids, self._poses, self._search32 = emb, places, ids, poses, search32
 
     def _search_matrix(self) -> np.ndarray:
         """The [N, D] float32 matrix queries are scored against."""
@@ -606,334 +496,14 @@ class PlaceDB:
             raise IndexError(f"row {bad} out of range: the database has {self._n} rows (0..{self._n - 1})")
         return r
 
-    @staticmethod
-    def _check_poses(poses: Any, n: int, single: bool) -> np.ndarray:
-        out = np.full((n, 4, 4), np.nan)
-        if poses is None:
-            return out
-        if isinstance(poses, list | tuple) and any(p is None for p in poses):
-            if len(poses) != n:
-                raise ValueError(f"poses must have one item per embedding ({n}), got {len(poses)}")
-            for i, p in enumerate(poses):
-                if p is not None:
-                    out[i] = _pose_array(p, f"pose {i}", (4, 4))
-            return out
-        arr = _as_float_array(poses, "poses")
-        if single and arr.shape == (4, 4):
-            arr = arr[None]
-        return _pose_array(arr, "poses", (n, 4, 4))
-
-    def _check_metadata(self, metadata: Sequence[dict] | None, n: int) -> list[dict]:
-        if metadata is None:
-            return [{} for _ in range(n)]
-        if isinstance(metadata, dict):
-            if n != 1:
-                raise ValueError(f"metadata must be a list of {n} dicts, got one dict")
-            metadata = [metadata]
-        if isinstance(metadata, str | bytes) or not isinstance(metadata, Sequence):
-            raise ValueError(f"metadata must be a list of {n} dicts, got {type(metadata).__name__}")
-        if len(metadata) != n:
-            raise ValueError(f"metadata must have one dict per embedding ({n}), got {len(metadata)}")
-        out = []
-        for i, m in enumerate(metadata):
-            name = f"metadata[{i}] (new entry {self._next_id + i})"
-            if not isinstance(m, dict):
-                raise ValueError(f"{name} must be a dict, got {type(m).__name__}")
-            try:
-                text = json.dumps(m, allow_nan=False)
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"{name} is not JSON-serialisable: {exc}") from None
-            out.append(json.loads(text))
-        return out
-
-    def _fill_from_file(self, a: dict[str, np.ndarray], path: Path) -> None:
-        """Check a loaded file's arrays for consistency and take them over."""
-        required = ("embeddings", "places", "entry_ids", "pose_rows", "poses", "metadata_json", "next_id")
-        missing = [key for key in required if key not in a]
-        if missing:
-            raise ValueError(f"{path} is missing arrays: {', '.join(missing)}")
-
-        def bad(what: str) -> ValueError:
-            return ValueError(f"{path} is inconsistent: {what}")
-
-        emb = a["embeddings"]
-        if emb.dtype != np.dtype(self._dtype) or emb.ndim != 2 or emb.shape[1] != self._dim:
-            raise bad(f"embeddings are {emb.dtype} {emb.shape}, expected {self._dtype} [N, {self._dim}]")
-        n = emb.shape[0]
-        for key in ("places", "entry_ids", "pose_rows"):
-            if a[key].dtype != np.int64 or a[key].ndim != 1:
-                raise bad(f"{key} must be a 1-D int64 array, got {a[key].dtype} {a[key].shape}")
-        places, ids, pose_rows, poses = a["places"], a["entry_ids"], a["pose_rows"], a["poses"]
-        if len(places) != n or len(ids) != n:
-            raise bad(f"{n} embeddings but {len(places)} places and {len(ids)} entry ids")
-        if n and places.min() < 0:
-            raise bad("negative place ids")
-        next_id = _scalar_int(a, "next_id", path)
-        if n and (ids[0] < 0 or (np.diff(ids) <= 0).any() or ids[-1] >= next_id):
-            raise bad(f"entry ids must be strictly increasing, non-negative and below next_id {next_id}")
-        if next_id < 0:
-            raise bad(f"next_id is {next_id}")
-        m = len(pose_rows)
-        if poses.dtype != np.float64 or poses.shape != (m, 4, 4):
-            raise bad(f"poses are {poses.dtype} {poses.shape}, expected float64 [{m}, 4, 4] (one per pose row)")
-        if m and (pose_rows[0] < 0 or pose_rows[-1] >= n or (np.diff(pose_rows) <= 0).any()):
-            raise bad(f"pose_rows must be strictly increasing rows in 0..{n - 1}")
-        if not np.isfinite(poses).all():
-            raise bad("poses are not finite")
-        if not np.isfinite(emb).all():
-            raise bad("embeddings are not finite")
-        norms = np.linalg.norm(emb.astype(np.float32), axis=1)
-        if n and np.abs(norms - 1).max() > _NORM_TOLERANCE[self._dtype]:
-            raise bad("embeddings are not unit vectors")
-        raw = a["metadata_json"]
-        if raw.dtype != np.uint8 or raw.ndim != 1:
-            raise bad(f"metadata_json must be 1-D uint8 (UTF-8 JSON), got {raw.dtype} {raw.shape}")
-        try:
-            meta = json.loads(raw.tobytes().decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise bad(f"metadata_json is not UTF-8 JSON: {exc}") from None
-        if not isinstance(meta, list) or len(meta) != n or not all(isinstance(x, dict) for x in meta):
-            raise bad(f"metadata_json must be a list of {n} dicts")
-
-        full_poses = np.full((n, 4, 4), np.nan)
-        full_poses[pose_rows] = poses
-        self._emb = np.ascontiguousarray(emb)
-        self._places = places
-        self._ids = ids
-        self._poses = full_poses
-        self._meta = meta
-        self._struct = _unpack_structures(a, n, path) if int(a["format_version"]) >= 2 else [None] * n
-        self._n = n
+    def _take(self, entries: Entries) -> None:
+        """Take over the (checked) entries of a loaded file."""
+        self._emb = entries.embeddings
+        self._places = entries.places
+        self._ids = entries.entry_ids
+        self._poses = entries.poses
+        self._meta = entries.metadata
+        self._struct = entries.structures
+        self._n = len(entries.entry_ids)
         self._posed = None
-        self._next_id = next_id
-
-
-def canonical_structure(structure: Any) -> Structure:
-    """``structure`` with its arrays in ``STRUCT_DTYPES`` (copies), or ValueError for what they cannot hold
-    exactly: a class id, area, box coordinate or image size out of its type's range, an infinite blob centre
-    (NaN, no depth, is fine). ``PlaceDB.add`` stores structures so, and the service journals them so."""
-    if not isinstance(structure, Structure):
-        raise ValueError(f"structure must be a vpr.runtime.verify.Structure or None, got {type(structure).__name__}")
-    try:
-        size = np.asarray(structure.image_size)
-    except (TypeError, ValueError):
-        size = np.zeros(0)
-    if size.shape != (2,) or size.dtype.kind not in "iu":
-        raise ValueError(f"structure.image_size must be (width, height) integers, got {structure.image_size!r}")
-    if (size < 0).any():
-        raise ValueError(f"structure.image_size must be non-negative, got {structure.image_size!r}")
-    out = {}
-    for name, dtype in STRUCT_DTYPES.items():
-        a = np.asarray(getattr(structure, name))
-        if dtype.kind == "f":
-            if a.dtype.kind not in "iuf":
-                raise ValueError(f"structure {name} must be numbers, got dtype {a.dtype}")
-            with np.errstate(over="ignore", invalid="ignore"):
-                cast = a.astype(dtype)
-            if np.isinf(cast).any():
-                raise ValueError(f"structure {name} holds an infinite value (NaN marks a blob without depth)")
-        else:
-            if a.dtype.kind not in "biu":
-                raise ValueError(f"structure {name} must be integers, got dtype {a.dtype}")
-            info = np.iinfo(dtype)
-            if a.size and (int(a.min()) < info.min or int(a.max()) > info.max):
-                raise ValueError(f"structure {name} has values outside {dtype} ({info.min}..{info.max})")
-            cast = a.astype(dtype)
-        out[name] = np.ascontiguousarray(cast)
-    return Structure(**out, image_size=(int(size[0]), int(size[1])))
-
-
-def _pack_structures(structs: list[Structure | None]) -> dict[str, np.ndarray]:
-    """The ``struct_*`` arrays of the file format (module docstring)."""
-    have = [s for s in structs if s is not None]
-    return {
-        "struct_counts": np.array([-1 if s is None else s.num_nodes for s in structs], dtype=np.int32),
-        "struct_image_size": np.array([(0, 0) if s is None else s.image_size for s in structs], np.int32).reshape(
-            -1, 2
-        ),
-        **{
-            f"struct_{key}": np.concatenate([getattr(s, key) for s in have] or [np.zeros((0, *_STRUCT_ROW[key]), dt)])
-            for key, dt in STRUCT_DTYPES.items()
-        },
-    }
-
-
-def _unpack_structures(a: dict[str, np.ndarray], n: int, path: Path) -> list[Structure | None]:
-    """The entries' structures from a file's ``struct_*`` arrays, checked for consistency."""
-    missing = [key for key in STRUCT_KEYS if key not in a]
-    if missing:
-        raise ValueError(f"{path} is missing arrays: {', '.join(missing)}")
-    counts, size = a["struct_counts"], a["struct_image_size"]
-    lab, xyz, areas, boxes = a["struct_labels"], a["struct_xyz"], a["struct_areas"], a["struct_boxes"]
-    if counts.dtype != np.int32 or counts.shape != (n,) or (n and counts.min() < -1):
-        raise ValueError(f"{path} is inconsistent: struct_counts must be [{n}] int32 >= -1")
-    if size.dtype != np.int32 or size.shape != (n, 2):
-        raise ValueError(f"{path} is inconsistent: struct_image_size must be [{n}, 2] int32")
-    t = int(np.maximum(counts, 0).sum())
-    for name, dt in STRUCT_DTYPES.items():
-        key, arr, shape = f"struct_{name}", a[f"struct_{name}"], (t, *_STRUCT_ROW[name])
-        if arr.dtype != dt or arr.shape != shape:
-            raise ValueError(
-                f"{path} is inconsistent: {key} is {arr.dtype} {arr.shape}, expected {np.dtype(dt)} {list(shape)}"
-            )
-    if np.isinf(xyz).any():
-        raise ValueError(f"{path} is inconsistent: struct_xyz holds inf")
-    out: list[Structure | None] = []
-    start = 0
-    for i, c in enumerate(counts.tolist()):
-        if c < 0:
-            out.append(None)
-            continue
-        sl = slice(start, start + c)
-        out.append(Structure(lab[sl], xyz[sl], areas[sl], boxes[sl], (int(size[i, 0]), int(size[i, 1]))))
-        start += c
-    return out
-
-
-def _top_k(mat: np.ndarray, scores: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Rows and similarities of the ``k`` best entries for each query, best first.
-
-    ``scores`` [Q, N] are the float32 BLAS products of ``mat`` [N, D] with the unit ``queries`` [Q, D]
-    (float64). BLAS rounds differently from row to row (tail rows, blocking), so identical vectors can score
-    an ulp apart and a batch can disagree with single queries. Hence: every entry within a float32 error
-    margin of the k-th score is a candidate, the candidates are re-scored in float64 by one elementwise
-    product and sum (the same arithmetic for every row), and ordered by (-similarity, row).
-    """
-    nq, n = scores.shape
-    rows = np.empty((nq, k), dtype=np.int64)
-    sims = np.empty((nq, k), dtype=np.float32)
-    if k >= n:
-        cand = np.broadcast_to(np.arange(n, dtype=np.int64), (nq, n))
-        return _rescore(mat, cand, queries, k, rows, sims)
-    part = np.argpartition(scores, n - k, axis=1)[:, n - k :]
-    # |float32 score - exact| <= (D + 1) 2^-24 for unit vectors (D products and the query's rounding to float32),
-    # so an entry of the true top k scores at least kth - 2 (D + 1) 2^-24; twice that for safety.
-    low = np.take_along_axis(scores, part, axis=1).min(axis=1) - 4 * (mat.shape[1] + 1) * 2.0**-24
-    wide = np.count_nonzero(scores >= low[:, None], axis=1)
-    plain = np.flatnonzero(wide == k)  # the usual case: no other entry near the k-th score
-    if len(plain):
-        rows[plain], sims[plain] = _rescore(mat, part[plain], queries[plain], k)
-    for i in np.flatnonzero(wide != k):
-        cand = np.flatnonzero(scores[i] >= low[i])[None, :]
-        rows[i], sims[i] = _rescore(mat, cand, queries[i : i + 1], k)
-    return rows, sims
-
-
-def _rescore(
-    mat: np.ndarray,
-    cand: np.ndarray,
-    queries: np.ndarray,
-    k: int,
-    rows: np.ndarray | None = None,
-    sims: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The best ``k`` of the candidate rows ``cand`` [Q, C] by float64 similarity, ties by row."""
-    nq, c = cand.shape
-    if rows is None or sims is None:
-        rows = np.empty((nq, k), dtype=np.int64)
-        sims = np.empty((nq, k), dtype=np.float32)
-    step = max(1, (1 << 22) // max(1, c * mat.shape[1]))  # bound the [step, C, D] float64 block to 32 MB
-    for s in range(0, nq, step):
-        cnd = cand[s : s + step]
-        exact = (mat[cnd].astype(np.float64) * queries[s : s + step, None, :]).sum(axis=2)
-        order = np.lexsort((cnd, -exact), axis=1)[:, :k]
-        rows[s : s + step] = np.take_along_axis(cnd, order, axis=1)
-        sims[s : s + step] = np.take_along_axis(exact, order, axis=1)
-    return rows, sims
-
-
-def _normalise(x: np.ndarray, what: str, item: str) -> np.ndarray:
-    """The rows of ``x`` [N, D] scaled to unit length (float64); NaN, inf or all-zero rows raise ValueError.
-    Rows are divided by their largest magnitude first, so neither tiny nor huge values under- or overflow."""
-    bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
-    if len(bad):
-        raise ValueError(f"{what} must be finite; {item} {int(bad[0])} has NaN or inf ({len(bad)} such)")
-    scale = np.abs(x).max(axis=1, initial=0.0)
-    bad = np.flatnonzero(scale == 0)
-    if len(bad):
-        raise ValueError(f"{what} must be non-zero; {item} {int(bad[0])} is all zeros ({len(bad)} such)")
-    x = x / scale[:, None]
-    return x / np.linalg.norm(x, axis=1)[:, None]
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    v = a.view()
-    v.flags.writeable = False
-    return v
-
-
-def _as_float_array(x: Any, what: str) -> np.ndarray:
-    """``x`` as a float64 array; refuses non-numeric (and bool, complex) input with a ValueError."""
-    try:
-        a = np.asarray(x)
-    except (TypeError, ValueError) as exc:  # ragged nested lists
-        raise ValueError(f"{what} must be a numeric array: {exc}") from None
-    if a.dtype.kind not in "fiu":
-        raise ValueError(f"{what} must be a real numeric array, got dtype {a.dtype}")
-    return a.astype(np.float64, copy=False)
-
-
-def as_int_array(x: Any, what: str) -> np.ndarray:
-    """``x`` as an int64 array; refuses non-integer input with a ValueError (also used by the service's
-    journal)."""
-    try:
-        a = np.asarray(x)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{what} must be an integer array: {exc}") from None
-    if a.size == 0 and a.dtype.kind == "f":  # np.asarray([]) is float64
-        a = a.astype(np.int64)
-    if a.dtype.kind not in "iu":
-        raise ValueError(f"{what} must be integers, got dtype {a.dtype}")
-    if a.dtype.kind == "u" and a.size and a.max() > np.iinfo(np.int64).max:
-        raise ValueError(f"{what} must fit in int64, got {int(a.max())}")
-    return a.astype(np.int64, copy=False)
-
-
-def _pose_array(p: Any, what: str, shape: tuple[int, ...]) -> np.ndarray:
-    a = _as_float_array(p, what)
-    if a.shape != shape:
-        raise ValueError(f"{what} must have shape {list(shape)} (4x4 camera-to-world), got {a.shape}")
-    if not np.isfinite(a).all():
-        where = "" if a.ndim == 2 else f" (entry {int(np.flatnonzero(~np.isfinite(a).all(axis=(1, 2)))[0])})"
-        raise ValueError(f"{what} must be finite{where}")
-    return a
-
-
-def _scalar_int(a: dict[str, np.ndarray], key: str, path: Path) -> int:
-    v = a.get(key)
-    if v is None or v.ndim != 0 or v.dtype.kind not in "iu":
-        raise ValueError(f"{path}: {key} must be a 0-d integer array, got {None if v is None else (v.dtype, v.shape)}")
-    return int(v)
-
-
-def _scalar_str(a: dict[str, np.ndarray], key: str, path: Path) -> str:
-    v = a.get(key)
-    if v is None or v.ndim != 0 or v.dtype.kind != "U":
-        raise ValueError(f"{path}: {key} must be a 0-d string array, got {None if v is None else (v.dtype, v.shape)}")
-    return str(v)
-
-
-def _umask() -> int:
-    """The process umask, read without changing it (Linux: /proc/self/status), else the usual 0o022."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("Umask:"):
-                return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    return 0o022
-
-
-def fsync_dir(folder: Path) -> None:
-    """Make a file creation or rename in ``folder`` durable; best effort (Windows cannot open folders). Also
-    used by the service's journal."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+        self._next_id = entries.next_id

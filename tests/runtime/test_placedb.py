@@ -8,8 +8,9 @@ import os
 import numpy as np
 import pytest
 
-from vpr.runtime import placedb
-from vpr.runtime.placedb import FORMAT_NAME, Match, PlaceDB
+from vpr.runtime import placedb_format, placedb_search
+from vpr.runtime.placedb import Match, PlaceDB
+from vpr.runtime.placedb_format import FORMAT_NAME
 
 D = 16
 N = 60
@@ -114,7 +115,7 @@ def test_batch_query_in_blocks_equals_one_block(monkeypatch):
     db, _ = make_db()
     queries = np.random.default_rng(3).standard_normal((7, D))
     whole = db.query_batch(queries, k=4)
-    monkeypatch.setattr(placedb, "_SCORE_BLOCK", 2 * N)  # two queries per block
+    monkeypatch.setattr(placedb_search, "_SCORE_BLOCK", 2 * N)  # two queries per block
     blocked = db.query_batch(queries, k=4)
     np.testing.assert_array_equal(whole[0], blocked[0])
     np.testing.assert_array_equal(whole[1], blocked[1])
@@ -393,7 +394,7 @@ def test_unknown_format_version_names_the_supported_ones(tmp_path):
     db, _ = make_db()
     path = db.save(tmp_path / "db.npz")
     future = rewrite(path, tmp_path / "v9.npz", format_version=np.array(9))
-    with pytest.raises(ValueError, match="format_version 9; this reader supports 1"):
+    with pytest.raises(ValueError, match="format_version 9; this code reads version 1, 2"):
         PlaceDB.load(future)
 
 
@@ -547,7 +548,7 @@ def test_a_version_1_file_loads_without_structure(tmp_path):
     assert loaded.structures([0, 7]) == [None, None]
     resaved = PlaceDB.load(loaded.save(tmp_path / "again.npz"))  # written as version 2
     with np.load(tmp_path / "again.npz") as f:
-        assert int(f["format_version"]) == placedb.FORMAT_VERSION == 2
+        assert int(f["format_version"]) == placedb_format.FORMAT_VERSION == 2
     assert not resaved.has_structure.any()
 
 

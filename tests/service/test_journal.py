@@ -21,16 +21,8 @@ import pytest
 
 from vpr.runtime.placedb import PlaceDB
 from vpr.runtime.verify import Structure
-from vpr.service.journal import (
-    HEADER,
-    MAGIC,
-    STRUCT_ARRAYS,
-    DurableDB,
-    Journal,
-    JournalDamage,
-    encode_record,
-    repair_journal,
-)
+from vpr.service.journal import STRUCT_ARRAYS, DurableDB, repair_journal
+from vpr.service.journal_file import HEADER, MAGIC, Journal, JournalDamage, encode_record
 
 D = 8
 MODEL = "gvpr-test"
@@ -59,20 +51,13 @@ def enroll_some(ddb: DurableDB, n: int, seed: int = 0, start: int = 0) -> list[i
 
 
 def snapshot(db: PlaceDB) -> dict:
-    return {
-        "ids": db.entry_ids.copy(),
-        "places": db.places.copy(),
-        "embeddings": db.embeddings.copy(),
-        "poses": db.poses.copy(),
-        "metadata": db.metadata,
-        "next_id": db.next_id,
-    }
+    """What every entry keeps (``PlaceDB.entries`` of all rows: ids, places, embeddings, poses, metadata)."""
+    return db.entries(np.arange(len(db))) | {"next_id": db.next_id}
 
 
 def assert_same(a: dict, b: dict) -> None:
-    assert a["next_id"] == b["next_id"]
-    assert a["metadata"] == b["metadata"]
-    for key in ("ids", "places", "embeddings", "poses"):
+    assert (a["next_id"], a["metadata"]) == (b["next_id"], b["metadata"])
+    for key in ("entry_ids", "places", "embeddings", "poses"):
         np.testing.assert_array_equal(a[key], b[key])
 
 
@@ -415,7 +400,7 @@ def test_remove_is_journaled_and_checked_first(db_path: Path) -> None:
             ddb.remove(places=[1.5])
         assert journal.stat().st_size == size
         before = snapshot(ddb.db)
-    assert before["ids"].tolist() == [0, 1, 3, 4, 8, 9]
+    assert before["entry_ids"].tolist() == [0, 1, 3, 4, 8, 9]
     with DurableDB(db_path, MODEL, D) as again:
         assert_same(snapshot(again.db), before)
         assert again.replayed == 12
