@@ -6,14 +6,17 @@ Modules:
     places   place labels from camera positions.
     readers  dataset readers: our simulator's format, SYNTHIA-SEQS, X-View AirSim.
     graph    scene graphs from semantic labels and depth (the paper's Algorithm 1).
-    segmenter  ONNX semantic segmentation: RGB(-D) to labels, for frames that come without them.
-    embedder the ONNX model (from ``vpr-export``) on onnxruntime.
+    segmenter  ONNX semantic segmentation: RGB(-D) to labels, for frames that come without them;
+             ``segmenter_info`` reads what it needs of a model (its metadata, or a ``class_map`` file).
+    embedder the ONNX model (from ``vpr-export``) on onnxruntime; ``onnx_model`` opens the sessions of both.
     placedb  the in-memory place database (``places.npz``).
     recognizer  frame -> graph -> embedding -> matches; ``db_cli`` is ``vpr-db``.
 
 The package ships a default model, a default segmenter and a demo database (``default_model_path()``,
 ``default_segmenter_path()``, ``default_db_path()``); ``docs/default-model.md`` tells how they were made.
 """
+
+from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path

@@ -12,18 +12,12 @@ columns, the graph config the graphs must be built with, the model id, the match
 Imports numpy and onnxruntime only.
 
 .. warning::
-    Floating-point mode. The session is created with ``session.set_denormal_as_zero``: onnxruntime
-    then sets flush-to-zero and denormals-are-zero on the thread that creates **the process's first**
-    session, for good (the CPU's per-thread mode, which threads started from that thread afterwards
-    inherit; measured with onnxruntime 1.32, there is no way back from Python). A one-thread session
-    computes on the caller's thread, so create the embedder on the thread that will call it, or before
-    starting the threads that will (as ``vpr-serve`` does): on such threads batch-1 latency is 1.5 ms
-    instead of 2.2 ms. Numbers below 1.2e-38 then become 0 in everything those threads compute.
+    Floating-point mode: creating the embedder flushes denormal floats to zero on the creating thread, for
+    good (``vpr.runtime.onnx_model``'s warning says what that means and which thread to create it on).
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -31,51 +25,31 @@ from pathlib import Path
 import numpy as np
 
 from vpr.runtime.graph import GraphConfig, SceneGraph, feature_names
+from vpr.runtime.json_fields import check_format_fields
+from vpr.runtime.onnx_model import METADATA_KEY, InfoField, open_session, read_metadata
 
-METADATA_KEY = "graphvpr"
+# METADATA_KEY and open_session are imported from here by the export side, the benchmarks and tests.
+__all__ = [
+    "KNOWN_MODEL_VERSIONS",
+    "METADATA_KEY",
+    "MODEL_FORMAT",
+    "MODEL_FORMAT_VERSION",
+    "Embedder",
+    "ModelInfo",
+    "open_session",
+]
+
 MODEL_FORMAT = "graphvpr-onnx"
 MODEL_FORMAT_VERSION = 1
 KNOWN_MODEL_VERSIONS = (1,)
+#: The errors for metadata of another format or version (``check_format_fields``).
+_FORMAT_ERRORS = (
+    "{where} is not a graphvpr model (format {raw!r}, expected {expected!r})",
+    "{where} has model format version {raw!r}; this runtime reads {reads}: upgrade graphvpr",
+)
 #: Graph-config fields that change what a graph's features mean: a graph built with other values does
 #: not fit the model (``kmax`` and ``features`` are handled by truncation and column selection).
 _GRAPH_FIELDS = ("min_blob_area", "max_edge_distance", "ignore_labels", "no_depth", "xyz_scale")
-
-
-def open_session(path: Path, threads: int | None):
-    """An onnxruntime CPU session the way the runtime runs every model (the embedder, the segmenter):
-    ``threads`` intra-op threads (``None``: onnxruntime's default), one operator at a time, warnings
-    only, and denormal floats flushed to zero (GRU gates and exp() of very negative scores underflow
-    into them; they make x86 arithmetic many times slower: flushing took batch-1 embedding from 2.3 to
-    1.5 ms, bench/runtime.py; see this module's warning for what it does to the calling thread).
-    ``ValueError`` naming ``path`` for a file onnxruntime cannot read."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    if threads is not None:
-        opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.log_severity_level = 3
-    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
-    try:
-        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    except Exception as exc:  # onnxruntime raises its own exception types for unreadable files
-        raise ValueError(f"{path} is not a readable ONNX model: {exc}") from exc
-
-
-def read_metadata(session, path: Path) -> dict | None:
-    """The JSON document under ``METADATA_KEY`` in a session's model, or ``None`` if it has none;
-    ``ValueError`` naming ``path`` if it is not a JSON object."""
-    custom = session.get_modelmeta().custom_metadata_map
-    if METADATA_KEY not in custom:
-        return None
-    try:
-        meta = json.loads(custom[METADATA_KEY])
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path} has unreadable graphvpr metadata: {exc}") from exc
-    if not isinstance(meta, dict):
-        raise ValueError(f"{path}: graphvpr metadata is not a JSON object")
-    return meta
 
 
 @dataclass(frozen=True)
@@ -95,15 +69,7 @@ class ModelInfo:
 
     @classmethod
     def from_metadata(cls, meta: dict, where: str = "model") -> ModelInfo:
-        if meta.get("format") != MODEL_FORMAT:
-            raise ValueError(
-                f"{where} is not a graphvpr model (format {meta.get('format')!r}, expected {MODEL_FORMAT!r})"
-            )
-        if meta.get("format_version") not in KNOWN_MODEL_VERSIONS:
-            raise ValueError(
-                f"{where} has model format version {meta.get('format_version')!r}; this runtime reads "
-                f"{', '.join(map(str, KNOWN_MODEL_VERSIONS))}: upgrade graphvpr"
-            )
+        check_format_fields(meta, where, MODEL_FORMAT, KNOWN_MODEL_VERSIONS, _FORMAT_ERRORS)
         try:
             kmax = int(meta["kmax"])
             graph_config = GraphConfig.from_json(meta["graph_config"])
@@ -130,8 +96,8 @@ class Embedder:
 
     Args:
         model: the ``.onnx`` file.
-        threads: onnxruntime intra-op threads (1 suits a robot board that runs other work; the
-            benchmark in ``bench/runtime.py`` measures 1 and 2).
+        threads: onnxruntime intra-op threads (1 suits a robot board that runs other work;
+            ``bench/runtime.py`` compares 1 and 2).
     """
 
     def __init__(self, model: str | Path, threads: int = 1) -> None:
@@ -163,22 +129,10 @@ class Embedder:
         if "embedding" not in outputs:
             raise ValueError(f"{self.path} has no 'embedding' output (outputs: {outputs})")
 
-    @property
-    def model_id(self) -> str:
-        return self.info.model_id
-
-    @property
-    def kmax(self) -> int:
-        return self.info.kmax
-
-    @property
-    def dim(self) -> int:
-        return self.info.embedding_dim
-
-    @property
-    def graph_config(self) -> GraphConfig:
-        """Build graphs with this config (``build_graph(..., embedder.graph_config)``)."""
-        return self.info.graph_config
+    model_id = InfoField()
+    kmax = InfoField()
+    dim = InfoField("embedding_dim", "The embedding's length D.")
+    graph_config = InfoField(doc="Build graphs with this config (``build_graph(..., embedder.graph_config)``).")
 
     def columns_for(self, config: GraphConfig) -> list[int]:
         """Which feature columns of graphs built with ``config`` the model reads, in its order."""

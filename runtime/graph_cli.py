@@ -25,16 +25,13 @@ from typing import TYPE_CHECKING
 
 from vpr.runtime.frame import LABEL_SOURCES
 from vpr.runtime.graph import FEATURE_SETS, GRAPH_PRESETS, NO_DEPTH, GraphConfig
+from vpr.runtime.readers.cli import add_filter_arguments, filter_values
 
 if TYPE_CHECKING:
     import numpy as np
 
     from vpr.runtime.frame import Frame
     from vpr.runtime.readers import Dataset
-
-
-def _names(text: str) -> set[str]:
-    return {t.strip() for t in text.split(",") if t.strip()}
 
 
 def _distance(text: str) -> float:
@@ -75,9 +72,7 @@ def parser() -> argparse.ArgumentParser:
         "angular sizes, edge lengths: unmoved when the camera turns)",
     )
     p.add_argument("--no-depth", choices=NO_DEPTH, help="blobs without valid depth: drop, or keep with a flag")
-    p.add_argument("--condition", type=_names, help="only these conditions (comma-separated)")
-    p.add_argument("--camera", type=_names, help="only these cameras (comma-separated)")
-    p.add_argument("--sequence", type=_names, help="only these sequences (comma-separated)")
+    add_filter_arguments(p)
     p.add_argument(
         "--labels",
         choices=LABEL_SOURCES,
@@ -98,20 +93,16 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+#: The options that override a field of the ``--preset``'s graph config (of the same name).
+CONFIG_OPTIONS = ("min_blob_area", "max_edge_distance", "kmax", "features", "no_depth")
+
+
 def config_from_args(args: argparse.Namespace) -> GraphConfig:
-    cfg = GRAPH_PRESETS[args.preset]
-    changes: dict[str, object] = {}
-    if args.min_blob_area is not None:
-        changes["min_blob_area"] = args.min_blob_area
-    if args.max_edge_distance is not None:
-        changes["max_edge_distance"] = args.max_edge_distance
-    if args.kmax is not None:
-        changes["kmax"] = args.kmax or None
-    if args.features is not None:
-        changes["features"] = args.features
-    if args.no_depth is not None:
-        changes["no_depth"] = args.no_depth
-    return replace(cfg, **changes)
+    """The ``--preset``'s graph config with the options given (``CONFIG_OPTIONS``; ``--kmax 0``: keep all)."""
+    changes = {name: getattr(args, name) for name in CONFIG_OPTIONS if getattr(args, name) is not None}
+    if "kmax" in changes:
+        changes["kmax"] = changes["kmax"] or None
+    return replace(GRAPH_PRESETS[args.preset], **changes)
 
 
 def label_source(args: argparse.Namespace) -> str:
@@ -199,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
         config = config_from_args(args)
         from vpr.runtime.readers import open_dataset
 
-        ds = open_dataset(args.dataset).select(conditions=args.condition, cameras=args.camera, sequences=args.sequence)
+        conditions, cameras, sequences = filter_values(args)
+        ds = open_dataset(args.dataset).select(conditions=conditions, cameras=cameras, sequences=sequences)
         labels = label_source(args)
         if args.viz is not None:
             if not 0 <= args.viz < len(ds):

@@ -19,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vpr.runtime.classes import class_table_json
+from vpr.runtime.files import atomic_path, check_format
 from vpr.runtime.graph import GraphConfig, SceneGraph, build_graph, feature_names
 from vpr.runtime.readers import Dataset, open_dataset
 from vpr.runtime.readers.base import world_offsets, world_prefix
@@ -167,10 +168,8 @@ def write_graphs(
         "frame_index": np.array([r.frame_index for r in records], dtype=np.int64),
         "frame_source": np.array([r.source for r in records], dtype=str),
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(out)
+    with atomic_path(out, suffix=".npz") as tmp:
+        np.savez_compressed(tmp, **arrays)
     return out
 
 
@@ -210,12 +209,9 @@ class GraphDataset:
                 arrays = {k: z[k] for k in z.files}
         except (OSError, ValueError) as exc:
             raise ValueError(f"{path} is not a readable .npz graph dataset: {exc}") from None
-        fmt = str(arrays.get("format", ""))
-        if fmt != FORMAT_NAME:
-            raise ValueError(f"{path}: format is {fmt!r}, expected {FORMAT_NAME!r}")
-        version = int(arrays["format_version"])
-        if version != FORMAT_VERSION:
-            raise ValueError(f"{path}: unknown format_version {version}; this reader knows {FORMAT_VERSION}")
+        version = arrays.get("format_version")
+        meta = {"format": str(arrays.get("format", "")), "format_version": None if version is None else int(version)}
+        check_format(meta, path, FORMAT_NAME, FORMAT_VERSION)
         return cls(arrays, path)
 
     @classmethod

@@ -3,7 +3,7 @@
 Blob by blob: a full-image mask per blob, its pixel count, centroid, external contour (bounding
 rectangle and area) and median depth computed from that mask alone; then, for **every pair** of blobs,
 ``bitwise_or`` of the two masks, ``connectedComponents`` (8-connectivity), and ``N == 2`` (background
-counted) means they touch. O(n^2 * H * W): seconds to a minute on a 1280x760 frame. Same definitions,
+counted) means they touch. O(n^2 * H * W): far slower than the fast path. Same definitions,
 node order and output as ``graph.build_graph`` (see its module docstring); only the method differs.
 """
 
@@ -22,9 +22,21 @@ def build_graph_literal(
     intrinsics: Intrinsics | tuple[float, float, float, float],
     config: GraphConfig | None = None,
 ) -> SceneGraph:
+    """``graph.build_graph`` computed the literal way (module docstring): the same graph, slowly."""
     config = config or GraphConfig()
     labels, depth, K = check_inputs(labels, depth, intrinsics)
-    h, w = labels.shape
+    masks, blobs = _blob_masks(labels, config)
+    z, first = _mask_depths(masks, depth)
+
+    def pairwise(_n: int) -> np.ndarray:
+        return _touching_pairs(masks)
+
+    return assemble(blobs, z, first, labels.shape, K, config, pairs=pairwise)
+
+
+def _blob_masks(labels: np.ndarray, config: GraphConfig) -> tuple[list[np.ndarray], Blobs]:
+    """A full-image mask per blob (class by class, 8-connected components of at least
+    ``config.min_blob_area`` pixels) and the blob table computed from each mask alone."""
     masks: list[np.ndarray] = []
     rows = []
     for c in range(int(labels.max()) + 1):
@@ -42,6 +54,18 @@ def build_graph_literal(
             ys, xs = np.nonzero(m)
             rows.append((c, area, (x, y, bw, bh), (xs.mean(), ys.mean()), cv2.contourArea(contours[0])))
             masks.append(m)
+    blobs = Blobs(
+        label=np.array([r[0] for r in rows], dtype=np.uint8),
+        area=np.array([r[1] for r in rows], dtype=np.int64),
+        box=np.array([r[2] for r in rows], dtype=np.int32).reshape(-1, 4),
+        uv=np.array([r[3] for r in rows], dtype=np.float64).reshape(-1, 2),
+        contour_area=np.array([r[4] for r in rows], dtype=np.float64),
+    )
+    return masks, blobs
+
+
+def _mask_depths(masks: list[np.ndarray], depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each blob's median valid depth (NaN without one) and its first pixel in raster order."""
     n = len(masks)
     z = np.full(n, np.nan)
     first = np.zeros(n, dtype=np.int64)
@@ -52,22 +76,15 @@ def build_graph_literal(
         vals = vals[np.isfinite(vals) & (vals > 0)]
         if len(vals):
             z[i] = np.median(vals)
-    blobs = Blobs(
-        label=np.array([r[0] for r in rows], dtype=np.uint8),
-        area=np.array([r[1] for r in rows], dtype=np.int64),
-        box=np.array([r[2] for r in rows], dtype=np.int32).reshape(-1, 4),
-        uv=np.array([r[3] for r in rows], dtype=np.float64).reshape(-1, 2),
-        contour_area=np.array([r[4] for r in rows], dtype=np.float64),
-    )
+    return z, first
 
-    def pairwise(_n: int) -> np.ndarray:
-        out = []
-        for i in range(n):
-            for j in range(i + 1, n):
-                bor = cv2.bitwise_or(masks[i], masks[j])
-                count, _ = cv2.connectedComponents(bor, connectivity=8)
-                if count == 2:
-                    out.append((i, j))
-        return np.array(out, dtype=np.int64).reshape(-1, 2)
 
-    return assemble(blobs, z, first, (h, w), K, config, pairs=pairwise)
+def _touching_pairs(masks: list[np.ndarray]) -> np.ndarray:
+    """``(i, j)``, ``i < j``, of every two blobs whose masks joined make one 8-connected component."""
+    out = []
+    for i in range(len(masks)):
+        for j in range(i + 1, len(masks)):
+            count, _ = cv2.connectedComponents(cv2.bitwise_or(masks[i], masks[j]), connectivity=8)
+            if count == 2:
+                out.append((i, j))
+    return np.array(out, dtype=np.int64).reshape(-1, 2)

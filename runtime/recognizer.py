@@ -37,7 +37,9 @@ import contextlib
 import copy
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -166,6 +168,33 @@ def fuse_position(
     return fused, len(views), float(np.sqrt(spread2 + 1.0 / w.sum()))
 
 
+def _check_sources(labels: str, segmenter: Segmenter | None) -> None:
+    if labels not in LABEL_SOURCES:
+        raise ValueError(f"unknown label source {labels!r}; valid: {', '.join(LABEL_SOURCES)}")
+    if labels == "segmenter" and segmenter is None:
+        raise ValueError('labels="segmenter" needs a segmenter')
+
+
+def _check_db(db: PlaceDB, embedder: Embedder) -> None:
+    """The database must hold the embeddings of the model in use."""
+    if db.model_id != embedder.model_id:
+        raise ValueError(
+            f"the place database was built with model {db.model_id}, but the model in use is "
+            f"{embedder.model_id}; rebuild it with vpr-db build"
+        )
+    if db.dim != embedder.dim:
+        raise ValueError(f"the place database holds {db.dim}-d embeddings, the model makes {embedder.dim}-d")
+
+
+def _from_model(value: object, name: str, kind: str, stored: Callable[[], Any]) -> Any:
+    """A ``Recognizer`` argument that may be ``"model"``: then ``stored()``, what the model's metadata keeps."""
+    if not isinstance(value, str):
+        return value
+    if value != "model":
+        raise ValueError(f'{name} must be {kind}, "model" or None, got {value!r}')
+    return stored()
+
+
 class Recognizer:
     """Args:
     embedder: the model.
@@ -202,17 +231,8 @@ class Recognizer:
         streams: Streams | None = None,
         confidence: ConfidenceModel | str | None = "model",
     ) -> None:
-        if labels not in LABEL_SOURCES:
-            raise ValueError(f"unknown label source {labels!r}; valid: {', '.join(LABEL_SOURCES)}")
-        if labels == "segmenter" and segmenter is None:
-            raise ValueError('labels="segmenter" needs a segmenter')
-        if db.model_id != embedder.model_id:
-            raise ValueError(
-                f"the place database was built with model {db.model_id}, but the model in use is "
-                f"{embedder.model_id}; rebuild it with vpr-db build"
-            )
-        if db.dim != embedder.dim:
-            raise ValueError(f"the place database holds {db.dim}-d embeddings, the model makes {embedder.dim}-d")
+        _check_sources(labels, segmenter)
+        _check_db(db, embedder)
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}")
         self.embedder, self.db, self.k = embedder, db, k
@@ -225,17 +245,19 @@ class Recognizer:
         if not 0.0 <= expand_below <= 1.0:
             raise ValueError(f"expand_below is a probability, got {expand_below}")
         stored = embedder.info.raw.get("verification") or {}
-        if isinstance(verify, str):
-            if verify != "model":
-                raise ValueError(f'verify must be a VerifyConfig, "model" or None, got {verify!r}')
-            verify = VerifyConfig.from_json(stored["config"]) if stored.get("config") else VerifyConfig()
-        self.verify_config: VerifyConfig | None = verify
+        self.verify_config: VerifyConfig | None = _from_model(
+            verify,
+            "verify",
+            "a VerifyConfig",
+            lambda: VerifyConfig.from_json(stored["config"]) if stored.get("config") else VerifyConfig(),
+        )
         self.verify_k, self.expand_k, self.expand_below = verify_k, expand_k, expand_below
-        if isinstance(confidence, str):
-            if confidence != "model":
-                raise ValueError(f'confidence must be a ConfidenceModel, "model" or None, got {confidence!r}')
-            confidence = ConfidenceModel.from_json(stored["confidence"]) if stored.get("confidence") else None
-        self.confidence_model: ConfidenceModel | None = confidence
+        self.confidence_model: ConfidenceModel | None = _from_model(
+            confidence,
+            "confidence",
+            "a ConfidenceModel",
+            lambda: ConfidenceModel.from_json(stored["confidence"]) if stored.get("confidence") else None,
+        )
         self.streams = streams if streams is not None else Streams()  # (an empty Streams is falsy)
 
     def labels(self, frame: Frame) -> tuple[np.ndarray, str]:

@@ -52,6 +52,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vpr.runtime.classes import CLASS_IDS
+from vpr.runtime.rigid_fit import fit_rigid, residual_sq, residual_sq_all, spread_of
 
 #: Why a candidate was not verified (``Verification.reason``).
 REASONS = {
@@ -295,8 +296,46 @@ def verify(
 def _verify_batch(
     query: Structure, qi: np.ndarray, cands: list[tuple[Structure, np.ndarray]], cfg: VerifyConfig
 ) -> list[Verification]:
+    """Steps 1 to 5 of the module docstring for the candidates ``cands`` (each with its usable blobs
+    ``ci``), all at once; ``qi``: the query's usable blobs."""
+    pc = _putative(query, qi, cands, cfg)
+    ok, rot, trans = _hypotheses(pc, cfg)
+    inlier, r, t = _best_hypothesis(pc, ok, rot, trans, cfg)
+    inlier, r, t, res2 = _refine(pc, inlier, r, t, cfg)
+    return _decide(pc, inlier, r, t, res2, cfg)
+
+
+@dataclass(frozen=True)
+class _Putative:
+    """The putative correspondences of ``k`` candidates: per candidate the ``mc`` heaviest pairs, heaviest
+    first, padded with zero weight."""
+
+    qi: np.ndarray  # (m,) the query's usable blobs
+    q_xyz: np.ndarray  # (m, 3) their centres
+    c_node: np.ndarray  # (k, nmax) candidate row -> node index in its structure
+    w: np.ndarray  # (k, mc) weights
+    valid: np.ndarray  # (k, mc) w > 0
+    count: np.ndarray  # (k,) valid pairs
+    a_idx: np.ndarray  # (k, mc) query row (into qi)
+    b_idx: np.ndarray  # (k, mc) candidate row (into ci)
+    qp: np.ndarray  # (k, mc, 3) query centres
+    cp: np.ndarray  # (k, mc, 3) candidate centres
+    thr: np.ndarray  # (k, mc) the inlier bound
+
+    @property
+    def rows(self) -> np.ndarray:
+        """(k, 1): indexes the first axis against (k, ...) index arrays."""
+        return np.arange(len(self.w))[:, None]
+
+    def one_to_one(self, inlier: np.ndarray, res2: np.ndarray) -> np.ndarray:
+        return _one_to_one(inlier, res2, self.a_idx, self.b_idx, len(self.qi), self.c_node.shape[1])
+
+
+def _putative(
+    query: Structure, qi: np.ndarray, cands: list[tuple[Structure, np.ndarray]], cfg: VerifyConfig
+) -> _Putative:
+    """1. Putative correspondences (module docstring) and their distinctiveness weights."""
     k = len(cands)
-    m = len(qi)
     nmax = max(len(ci) for _, ci in cands)
     q_xyz = query.xyz[qi].astype(np.float64)  # (m, 3)
     q_lab = query.labels[qi]
@@ -305,15 +344,14 @@ def _verify_batch(
     c_xyz = np.zeros((k, nmax, 3))
     c_lab = np.full((k, nmax), -1, np.int64)
     c_area = np.ones((k, nmax))
-    c_node = np.zeros((k, nmax), np.int64)  # candidate row -> node index in its structure
+    c_node = np.zeros((k, nmax), np.int64)
     for j, (s, ci) in enumerate(cands):
         n = len(ci)
         c_xyz[j, :n] = s.xyz[ci]
         c_lab[j, :n] = s.labels[ci]
         c_area[j, :n] = s.areas[ci]
         c_node[j, :n] = ci
-
-    # 1. putative correspondences: compat[k, m, nmax]
+    # compat[k, m, nmax]
     compat = q_lab[None, :, None].astype(np.int64) == c_lab[:, None, :]
     compat &= np.abs(np.log(q_area[None, :, None] / c_area[:, None, :])) <= math.log(cfg.max_area_ratio)
     if cfg.dof == 4:
@@ -325,86 +363,122 @@ def _verify_batch(
     mc = min(cfg.max_correspondences, flat.shape[1])
     # The mc heaviest pairs per candidate, heaviest first; ties by index (deterministic).
     order = np.argsort(-flat, axis=1, kind="stable")[:, :mc]
-    sel = np.arange(k)
-    rows = sel[:, None]  # indexes the first axis against (k, ...) index arrays
+    rows = np.arange(k)[:, None]
     w = flat[rows, order]  # (k, mc)
-    valid = w > 0
-    count = valid.sum(axis=1)  # (k,)
-    a_idx, b_idx = np.divmod(order, nmax)  # query row (into qi), candidate row (into ci)
-    qp = q_xyz[a_idx]  # (k, mc, 3)
+    a_idx, b_idx = np.divmod(order, nmax)
     cp = c_xyz[rows, b_idx]  # (k, mc, 3)
-    thr = cfg.inlier_m + cfg.inlier_rel * cp[..., 2]  # (k, mc)
+    return _Putative(
+        qi=qi,
+        q_xyz=q_xyz,
+        c_node=c_node,
+        w=w,
+        valid=w > 0,
+        count=(w > 0).sum(axis=1),
+        a_idx=a_idx,
+        b_idx=b_idx,
+        qp=q_xyz[a_idx],
+        cp=cp,
+        thr=cfg.inlier_m + cfg.inlier_rel * cp[..., 2],
+    )
 
-    # 2. hypotheses from minimal sets drawn among each candidate's valid correspondences; sets whose
-    # pairwise distances disagree are discarded, and the first ``hypotheses`` that pass are scored
+
+def _hypotheses(pc: _Putative, cfg: VerifyConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """2. Hypotheses from minimal sets drawn among each candidate's valid correspondences; sets whose
+    pairwise distances disagree are discarded, and the first ``hypotheses`` that pass are fitted.
+    Returns which passed (k, h) and the motions (k, h, 3, 3), (k, h, 3)."""
     min_set = 2 if cfg.dof == 4 else 3
+    k = len(pc.w)
     h = cfg.hypotheses
     draws = _DRAW_FACTOR * h
-    picks = (_uniforms((k, draws, min_set), cfg.seed) * np.maximum(count, 1)[:, None, None]).astype(np.int64)
-    ok = np.repeat(count[:, None] >= min_set, draws, axis=1)
+    picks = (_uniforms((k, draws, min_set), cfg.seed) * np.maximum(pc.count, 1)[:, None, None]).astype(np.int64)
+    ok = np.repeat(pc.count[:, None] >= min_set, draws, axis=1)
+    rows = pc.rows
     kk = rows[:, :, None]
-    pa_q, pa_c = a_idx[kk, picks], b_idx[kk, picks]  # (k, draws, s)
-    sq, sc, st = qp[kk, picks], cp[kk, picks], thr[kk, picks]  # (k, draws, s, 3), ..., (k, draws, s)
+    pa_q, pa_c = pc.a_idx[kk, picks], pc.b_idx[kk, picks]  # (k, draws, s)
+    sq, sc, st = pc.qp[kk, picks], pc.cp[kk, picks], pc.thr[kk, picks]  # (k, draws, s, 3), ..., (k, draws, s)
     for x in range(min_set):
         for y in range(x + 1, min_set):
             ok &= (pa_q[..., x] != pa_q[..., y]) & (pa_c[..., x] != pa_c[..., y])  # distinct blobs on both sides
-            # a rigid motion keeps distances (and, about y, height differences)
-            dq = np.linalg.norm(sq[:, :, x] - sq[:, :, y], axis=-1)
-            dc = np.linalg.norm(sc[:, :, x] - sc[:, :, y], axis=-1)
-            ok &= np.abs(dq - dc) <= st[:, :, x] + st[:, :, y]
-            if cfg.dof == 4:
-                dyq = sq[:, :, x, 1] - sq[:, :, y, 1]
-                ok &= np.abs(dyq - (sc[:, :, x, 1] - sc[:, :, y, 1])) <= st[:, :, x] + st[:, :, y]
+            ok &= _keeps_distances(sq[:, :, x], sq[:, :, y], sc[:, :, x], sc[:, :, y], st[:, :, x] + st[:, :, y], cfg)
     keep = np.argsort(~ok, axis=1, kind="stable")[:, :h]  # passing sets first, in draw order
     ok, sq, sc = ok[rows, keep], sq[rows, keep], sc[rows, keep]
-    rot, trans = _fit(sq, sc, None, cfg.dof)  # (k, h, 3, 3), (k, h, 3)
+    rot, trans = fit_rigid(sq, sc, None, cfg.dof)
+    return ok, rot, trans
 
-    # 3. score every hypothesis on every correspondence
-    thr2 = (thr * thr)[:, None]  # (k, 1, mc)
-    r2 = _residual_sq_all(rot, trans, qp, cp)  # (k, h, mc)
+
+def _keeps_distances(
+    qx: np.ndarray, qy: np.ndarray, cx: np.ndarray, cy: np.ndarray, bound: np.ndarray, cfg: VerifyConfig
+) -> np.ndarray:
+    """Whether a rigid motion can move the query points ``qx``, ``qy`` onto ``cx``, ``cy`` within ``bound``:
+    it keeps their distance (and, about y, their height difference)."""
+    dq = np.linalg.norm(qx - qy, axis=-1)
+    dc = np.linalg.norm(cx - cy, axis=-1)
+    ok = np.abs(dq - dc) <= bound
+    if cfg.dof == 4:
+        ok &= np.abs((qx[..., 1] - qy[..., 1]) - (cx[..., 1] - cy[..., 1])) <= bound
+    return ok
+
+
+def _best_hypothesis(
+    pc: _Putative, ok: np.ndarray, rot: np.ndarray, trans: np.ndarray, cfg: VerifyConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """3. Every hypothesis scored on every correspondence; the best one's inliers (k, mc) and motion."""
+    sel = np.arange(len(pc.w))
+    thr2 = (pc.thr * pc.thr)[:, None]  # (k, 1, mc)
+    r2 = residual_sq_all(rot, trans, pc.qp, pc.cp)  # (k, h, mc)
     # each inlier's weight times its gain, summed per hypothesis; the gain is zero beyond the bound and the
     # weight zero for the padding, so only the sets that failed the distance test need masking
-    score = np.where(ok, (_gain(r2, thr2, cfg) @ w[..., None])[..., 0], -1.0)
+    score = np.where(ok, (_gain(r2, thr2, cfg) @ pc.w[..., None])[..., 0], -1.0)
     best = np.argmax(score, axis=1)  # (k,)
-    inlier = (r2[sel, best] <= thr2[:, 0]) & valid & ok[sel, best][:, None]  # (k, mc)
-    r, t = rot[sel, best], trans[sel, best]
+    inlier = (r2[sel, best] <= thr2[:, 0]) & pc.valid & ok[sel, best][:, None]  # (k, mc)
+    return inlier, rot[sel, best], trans[sel, best]
 
-    # 4. refinement on the inliers, thinned to one-to-one pairs (a blob near two of the same class must
-    # not pull the fit twice)
-    res2 = _residual_sq(r, t, qp, cp, cfg.dof)
+
+def _refine(
+    pc: _Putative, inlier: np.ndarray, r: np.ndarray, t: np.ndarray, cfg: VerifyConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """4. Refinement on the inliers, thinned to one-to-one pairs (a blob near two of the same class must
+    not pull the fit twice). Returns the inliers, the motion and the squared residuals."""
+    min_set = 2 if cfg.dof == 4 else 3
+    res2 = residual_sq(r, t, pc.qp, pc.cp, cfg.dof)
     for _ in range(cfg.refine_iterations):
-        pairs = _one_to_one(inlier, res2, a_idx, b_idx, m, nmax)
+        pairs = pc.one_to_one(inlier, res2)
         enough = pairs.sum(axis=1) >= min_set
         if not enough.any():
             break
-        rr, tt = _fit(qp, cp, w * pairs, cfg.dof)
+        rr, tt = fit_rigid(pc.qp, pc.cp, pc.w * pairs, cfg.dof)
         r = np.where(enough[:, None, None], rr, r)
         t = np.where(enough[:, None], tt, t)
-        res2 = _residual_sq(r, t, qp, cp, cfg.dof)
-        inlier = np.where(enough[:, None], (res2 <= thr * thr) & valid, inlier)
+        res2 = residual_sq(r, t, pc.qp, pc.cp, cfg.dof)
+        inlier = np.where(enough[:, None], (res2 <= pc.thr * pc.thr) & pc.valid, inlier)
+    return inlier, r, t, res2
 
-    # 5. the decision, for all candidates at once
-    fitted = inlier.sum(axis=1) >= min_set
-    inlier = _one_to_one(inlier, res2, a_idx, b_idx, m, nmax)
+
+def _decide(
+    pc: _Putative, inlier: np.ndarray, r: np.ndarray, t: np.ndarray, res2: np.ndarray, cfg: VerifyConfig
+) -> list[Verification]:
+    """5. The decision, for all candidates at once; one ``Verification`` per candidate."""
+    k, m = len(pc.w), len(pc.qi)
+    fitted = inlier.sum(axis=1) >= (2 if cfg.dof == 4 else 3)
+    inlier = pc.one_to_one(inlier, res2)
     q_used = np.zeros((k, m), bool)
-    q_used[np.nonzero(inlier)[0], a_idx[inlier]] = True
+    q_used[np.nonzero(inlier)[0], pc.a_idx[inlier]] = True
     n_inl = inlier.sum(axis=1)
-    support = (w * inlier * _gain(res2, thr * thr, cfg)).sum(axis=1)
+    support = (pc.w * inlier * _gain(res2, pc.thr * pc.thr, cfg)).sum(axis=1)
     rmse = np.sqrt((res2 * inlier).sum(axis=1) / np.maximum(n_inl, 1))
-    spread = _spread(q_used, q_xyz, cfg.dof)
+    spread = spread_of(q_used, pc.q_xyz, cfg.dof)
     reason = np.where(n_inl < cfg.min_inliers, "too_few_inliers", np.where(spread < cfg.min_spread_m, "degenerate", ""))
-    pairs_all = np.stack([qi[a_idx], c_node[rows, b_idx]], axis=2)  # (k, mc, 2) node indices
+    pairs_all = np.stack([pc.qi[pc.a_idx], pc.c_node[pc.rows, pc.b_idx]], axis=2)  # (k, mc, 2) node indices
     poses = np.zeros((k, 4, 4))
     poses[:, :3, :3], poses[:, :3, 3], poses[:, 3, 3] = r, t, 1.0
     results = []
     for j in range(k):
-        nvalid = int(count[j])
+        nvalid = int(pc.count[j])
         if nvalid == 0:
             results.append(_failed("no_correspondences", 0))
             continue
         inl_j = inlier[j, :nvalid]
         pairs = pairs_all[j, :nvalid]
-        pose = poses[j] if fitted[j] else None
         why = str(reason[j]) or None
         results.append(
             Verification(
@@ -415,7 +489,7 @@ def _verify_batch(
                 support=float(support[j]),
                 rmse_m=float(rmse[j]) if n_inl[j] else math.nan,
                 spread_m=float(spread[j]),
-                relative_pose=pose,
+                relative_pose=poses[j] if fitted[j] else None,
                 pairs=pairs[inl_j],
                 outlier_pairs=pairs[~inl_j],
             )
@@ -439,51 +513,6 @@ def _one_to_one(
     return out
 
 
-def _residual_sq(rot: np.ndarray, trans: np.ndarray, q: np.ndarray, c: np.ndarray, dof: int) -> np.ndarray:
-    """``|R q + t - c|^2`` for batches: R (..., 3, 3), t (..., 3), q and c (..., n, 3) broadcasting
-    against them; (..., n). Written out per coordinate (numpy's einsum and matmul are slow on 3x3
-    blocks); for 4-DoF the zeros and the one of a rotation about y are skipped."""
-    if dof == 4:
-        cs, sn = rot[..., 0, 0, None], rot[..., 0, 2, None]
-        qx, qz = q[..., 0], q[..., 2]
-        dx = cs * qx + sn * qz + (trans[..., 0, None] - c[..., 0])
-        dy = q[..., 1] + (trans[..., 1, None] - c[..., 1])
-        dz = cs * qz - sn * qx + (trans[..., 2, None] - c[..., 2])
-        return dx * dx + dy * dy + dz * dz
-    out = None
-    for i in range(3):
-        d = (
-            rot[..., i, 0, None] * q[..., 0]
-            + rot[..., i, 1, None] * q[..., 1]
-            + rot[..., i, 2, None] * q[..., 2]
-            + (trans[..., i, None] - c[..., i])
-        )
-        out = d * d if out is None else out + d * d
-    return out
-
-
-def _residual_sq_all(rot: np.ndarray, trans: np.ndarray, q: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """``|R_h q_n + t_h - c_n|^2`` of every hypothesis h against every correspondence n, per candidate:
-    R (k, h, 3, 3), t (k, h, 3), q and c (k, n, 3); (k, h, n). The square expanded, ``|q|^2 + |c|^2 + |t|^2
-    + 2 (R^T t).q - 2 t.c - 2 c^T R q``, is one matrix product of per-hypothesis and per-correspondence
-    terms (17 each), far fewer array passes than moving every point by every hypothesis; the cancellation
-    costs ~1e-12 m^2 at street distances (float64), and the result is clipped at zero."""
-    k, n = q.shape[:2]
-    f = np.empty((k, n, 17))
-    f[..., 0] = (q * q).sum(axis=-1) + (c * c).sum(axis=-1)
-    f[..., 1] = 1.0
-    f[..., 2:5] = q
-    f[..., 5:8] = c
-    f[..., 8:] = (c[..., :, None] * q[..., None, :]).reshape(k, n, 9)
-    g = np.empty((*trans.shape[:-1], 17))
-    g[..., 0] = 1.0
-    g[..., 1] = (trans * trans).sum(axis=-1)
-    g[..., 2:5] = 2.0 * (rot * trans[..., :, None]).sum(axis=-2)
-    g[..., 5:8] = -2.0 * trans
-    g[..., 8:] = -2.0 * rot.reshape(*rot.shape[:-2], 9)
-    return np.maximum(g @ np.swapaxes(f, -1, -2), 0.0)
-
-
 def _gain(r2: np.ndarray, thr2: np.ndarray, cfg: VerifyConfig) -> np.ndarray:
     """What a correspondence (squared residual ``r2``, squared bound ``thr2``) adds to a hypothesis' score,
     zero beyond the bound: 1 within it (``score="count"``, RANSAC), or ``1 - r2 / thr2`` (``"msac"``),
@@ -491,57 +520,3 @@ def _gain(r2: np.ndarray, thr2: np.ndarray, cfg: VerifyConfig) -> np.ndarray:
     if cfg.score == "count":
         return (r2 <= thr2).astype(np.float64)
     return np.clip(1.0 - r2 / thr2, 0.0, 1.0)
-
-
-def _spread(used: np.ndarray, pts: np.ndarray, dof: int) -> np.ndarray:
-    """For each candidate, the spread of the query blobs ``used`` (k, m) among ``pts`` (m, 3): the second
-    largest standard deviation along a principal axis, metres (4-DoF: of their x, z; 6-DoF: in 3-D).
-    Zero for fewer than two blobs: collinear or coincident blobs do not fix a pose."""
-    p = pts[:, [0, 2]] if dof == 4 else pts
-    n = used.sum(axis=1)
-    wn = used / np.maximum(n, 1)[:, None]
-    mean = wn @ p
-    cov = np.einsum("km,kmi,kmj->kij", wn, p[None] - mean[:, None], p[None] - mean[:, None])
-    ev = np.linalg.eigvalsh(cov)  # ascending
-    out = np.sqrt(np.maximum(ev[:, -2], 0.0))
-    return np.where(n >= 2, out, 0.0)
-
-
-def _fit(q: np.ndarray, c: np.ndarray, w: np.ndarray | None, dof: int) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted least-squares rigid motions ``c ~ R q + t`` for batches: ``q``, ``c`` (..., n, 3), weights
-    (..., n) (None: equal). Returns R (..., 3, 3) and t (..., 3). A batch item with zero total weight gets
-    the identity.
-    4-DoF: R is a rotation about the y axis (closed form from the horizontal cross-covariance); 6-DoF:
-    Kabsch/Umeyama with the reflection fix."""
-    if w is None:
-        w = np.ones(q.shape[:-1])
-    ws = w.sum(axis=-1, keepdims=True)
-    wn = w / np.where(ws > 0, ws, 1.0)
-    cq = (wn[..., None, :] @ q)[..., 0, :]
-    cc = (wn[..., None, :] @ c)[..., 0, :]
-    q0 = q - cq[..., None, :]
-    c0 = c - cc[..., None, :]
-    if dof == 4:
-        # Rotation about y by theta: x' = cos x + sin z, z' = -sin x + cos z. With complex numbers
-        # u = z + i x, u' = e^{i theta} u, so theta is the angle of sum w conj(u_q) u_c.
-        uq = q0[..., 2] + 1j * q0[..., 0]
-        uc = c0[..., 2] + 1j * c0[..., 0]
-        s = (wn * np.conj(uq) * uc).sum(axis=-1)
-        theta = np.angle(s)
-        cs, sn = np.cos(theta), np.sin(theta)
-        rot = np.zeros((*theta.shape, 3, 3))
-        rot[..., 0, 0] = cs
-        rot[..., 0, 2] = sn
-        rot[..., 1, 1] = 1.0
-        rot[..., 2, 0] = -sn
-        rot[..., 2, 2] = cs
-    else:
-        cov = np.einsum("...n,...ni,...nj->...ij", wn, c0, q0)
-        u, _, vt = np.linalg.svd(cov)
-        d = np.sign(np.linalg.det(u @ vt))
-        d = np.where(d == 0, 1.0, d)
-        fix = np.ones((*d.shape, 3))
-        fix[..., 2] = d
-        rot = (u * fix[..., None, :]) @ vt
-    trans = cc - (rot @ cq[..., None])[..., 0]
-    return rot, trans

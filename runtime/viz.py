@@ -91,27 +91,13 @@ def render_match(
     _check_image(query_rgb, "query_rgb")
     if match_rgb is not None:
         _check_image(match_rgb, "match_rgb")
-    q_side = _side(details, "query")
     m_side = _side(details, "match")
-    if m_side is None:  # nothing to compare: the images alone (module docstring)
-        q_side = None
+    q_side = _side(details, "query") if m_side is not None else None  # nothing to compare: the images alone
     hq, wq = query_rgb.shape[:2]
     s = display_scale(hq)
     ph = max(1, round(hq * s))
     left = _resize(query_rgb, max(1, round(wq * s)), ph)
-
-    if match_rgb is not None:
-        hm, wm = match_rgb.shape[:2]
-        sm = ph / hm
-        right = _resize(match_rgb, max(1, round(wm * sm)), ph)
-        right_note = "MATCH"
-    else:
-        mw, mh = _schematic_size((wq, hq), m_side)
-        sm = ph / mh
-        right = np.empty((ph, max(1, round(mw * sm)), 3), np.uint8)
-        right[:] = CANVAS_RGB
-        right_note = "MATCH (no image: its blobs)" if m_side is not None else "MATCH (no image)"
-
+    right, sm, right_note = _match_panel(match_rgb, m_side, (wq, hq), ph)
     fs = _font_scale(ph)
     inliers = _pairs(details, "inlier_pairs", q_side, m_side)
     outliers = _pairs(details, "outlier_pairs", q_side, m_side)
@@ -122,36 +108,66 @@ def render_match(
         _boxes(right, m_side, sm, filled=match_rgb is None)
     _label(left, "QUERY", fs)
     _label(right, right_note, fs)
-
     panels = np.empty((ph, left.shape[1] + GAP + right.shape[1], 3), np.uint8)
     panels[:] = CANVAS_RGB
     panels[:, : left.shape[1]] = left
-    x0 = left.shape[1] + GAP
-    panels[:, x0:] = right
+    panels[:, left.shape[1] + GAP :] = right
     if q_side is not None and m_side is not None:
+        ends = (q_side[1], s, 0), (m_side[1], sm, left.shape[1] + GAP)
         thick = max(1, round(fs * 3))
-        for pairs, colour, t in ((shown, OUTLIER_RGB, max(1, thick - 1)), (inliers, INLIER_RGB, thick)):
-            for a, b in pairs:
-                p = _centre(q_side[1][a], s)
-                q = _centre(m_side[1][b], sm)
-                q = (q[0] + x0, q[1])
-                cv2.line(panels, p, q, colour, t, cv2.LINE_AA)
-                cv2.circle(panels, p, t + 1, colour, -1, cv2.LINE_AA)
-                cv2.circle(panels, q, t + 1, colour, -1, cv2.LINE_AA)
-
-    if details is None:
-        legend = "no verification details: no boxes or correspondences drawn"
-    elif m_side is None:
-        legend = "the entry keeps no scene structure: no boxes or correspondences drawn"
-    else:
-        more = f" (showing {len(shown)})" if len(shown) < len(outliers) else ""
-        legend = (
-            f"green: {_count(len(inliers), 'inlier pair')} | red: {_count(len(outliers), 'outlier pair')}{more} | "
-            f"boxes: blobs of query {len(q_side[0]) if q_side else 0}, match {len(m_side[0])}"
-        )
+        _lines(panels, shown, ends, OUTLIER_RGB, max(1, thick - 1))
+        _lines(panels, inliers, ends, INLIER_RGB, thick)
+    legend = _legend(details, q_side, m_side, len(inliers), len(outliers), len(shown))
     classes = sorted({int(c) for side in (q_side, m_side) if side is not None for c in side[0]})
     band = _caption(panels.shape[1], [*str(title).split("\n"), legend], classes, fs)
     return np.concatenate([band, panels], axis=0)
+
+
+def _match_panel(
+    match_rgb: np.ndarray | None, side: tuple | None, query_size: tuple[int, int], height: int
+) -> tuple[np.ndarray, float, str]:
+    """The right panel at ``height`` pixels, its scale and its label: the entry's image, or the schematic's
+    canvas."""
+    if match_rgb is not None:
+        hm, wm = match_rgb.shape[:2]
+        sm = height / hm
+        return _resize(match_rgb, max(1, round(wm * sm)), height), sm, "MATCH"
+    mw, mh = _schematic_size(query_size, side)
+    sm = height / mh
+    canvas = np.empty((height, max(1, round(mw * sm)), 3), np.uint8)
+    canvas[:] = CANVAS_RGB
+    return canvas, sm, "MATCH (no image: its blobs)" if side is not None else "MATCH (no image)"
+
+
+def _lines(
+    panels: np.ndarray,
+    pairs: Sequence[tuple[int, int]],
+    ends: tuple[tuple[np.ndarray, float, int], tuple[np.ndarray, float, int]],
+    colour: tuple[int, int, int],
+    thickness: int,
+) -> None:
+    """Join the centres of each pair's boxes; ``ends``: per side, its boxes, its scale and its panel's x."""
+    (q_boxes, s, _), (m_boxes, sm, x0) = ends
+    for a, b in pairs:
+        p = _centre(q_boxes[a], s)
+        q = _centre(m_boxes[b], sm)
+        q = (q[0] + x0, q[1])
+        cv2.line(panels, p, q, colour, thickness, cv2.LINE_AA)
+        cv2.circle(panels, p, thickness + 1, colour, -1, cv2.LINE_AA)
+        cv2.circle(panels, q, thickness + 1, colour, -1, cv2.LINE_AA)
+
+
+def _legend(details: dict | None, q_side: tuple | None, m_side: tuple | None, n_in: int, n_out: int, shown: int) -> str:
+    """The legend line: what the lines mean and how many of each there are, or why there are none."""
+    if details is None:
+        return "no verification details: no boxes or correspondences drawn"
+    if m_side is None:
+        return "the entry keeps no scene structure: no boxes or correspondences drawn"
+    more = f" (showing {shown})" if shown < n_out else ""
+    return (
+        f"green: {_count(n_in, 'inlier pair')} | red: {_count(n_out, 'outlier pair')}{more} | "
+        f"boxes: blobs of query {len(q_side[0]) if q_side else 0}, match {len(m_side[0])}"
+    )
 
 
 def _count(n: int, what: str) -> str:
@@ -341,6 +357,12 @@ def title_for(reply: dict) -> str:
     r = reply if isinstance(reply, dict) else {}
     matches = r.get("matches") or []
     best = matches[0] if matches and isinstance(matches[0], dict) else {}
+    parts = (part(r, best) for part in _TITLE_PARTS)
+    return " | ".join(p for p in parts if p)
+
+
+def _headline(r: dict, best: dict) -> str:
+    """``VERIFIED``/``NOT VERIFIED (why)``, the place and the confidence (or the best match's score)."""
     reason = r.get("reason")
     if r.get("verified"):
         head = "VERIFIED"
@@ -358,22 +380,39 @@ def title_for(reply: dict) -> str:
         parts.append(f"conf {r['confidence']:.2f}")
     elif _number(best.get("score")):
         parts.append(f"score {best['score']:.2f}")
-    out = [" ".join(parts)]
-    if _number(r.get("inliers")):
-        out.append(f"{int(r['inliers'])} inliers")
+    return " ".join(parts)
+
+
+def _inliers_part(r: dict, best: dict) -> str | None:
+    return f"{int(r['inliers'])} inliers" if _number(r.get("inliers")) else None
+
+
+def _pose_part(r: dict, best: dict) -> str | None:
     pose = _pose(r.get("relative_pose"))
-    if pose is not None:
-        t = pose[:3, 3]
-        yaw = math.degrees(math.atan2(pose[0, 2], pose[2, 2]))  # about the camera's y axis
-        out.append(f"t = ({t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f}) m yaw {yaw:.1f} deg")
-    if _number(best.get("similarity")):
-        out.append(f"sim {best['similarity']:.2f}")
+    if pose is None:
+        return None
+    t = pose[:3, 3]
+    yaw = math.degrees(math.atan2(pose[0, 2], pose[2, 2]))  # about the camera's y axis
+    return f"t = ({t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f}) m yaw {yaw:.1f} deg"
+
+
+def _similarity_part(r: dict, best: dict) -> str | None:
+    return f"sim {best['similarity']:.2f}" if _number(best.get("similarity")) else None
+
+
+def _stream_part(r: dict, best: dict) -> str | None:
     stream = r.get("stream")
-    if isinstance(stream, dict) and stream.get("name"):
-        out.append(f"stream {stream['name']} ({stream.get('agreeing', 0)} agreeing)")
-    if r.get("labels_from") == "segmenter":
-        out.append("query segmented")
-    return " | ".join(out)
+    if not (isinstance(stream, dict) and stream.get("name")):
+        return None
+    return f"stream {stream['name']} ({stream.get('agreeing', 0)} agreeing)"
+
+
+def _segmented_part(r: dict, best: dict) -> str | None:
+    return "query segmented" if r.get("labels_from") == "segmenter" else None
+
+
+#: The caption's parts, in order; each gives its text of a reply and its best match, or None.
+_TITLE_PARTS = (_headline, _inliers_part, _pose_part, _similarity_part, _stream_part, _segmented_part)
 
 
 def _number(v: object) -> bool:

@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from vpr.runtime.class_map import CLASS_MAP_FORMAT, load_class_map
 from vpr.runtime.classes import CLASS_IDS, CLASS_NAMES, NUM_CLASSES
-from vpr.runtime.embedder import METADATA_KEY
-from vpr.runtime.segmenter import CLASS_MAP_FORMAT, SEGMENTER_FORMAT, Segmenter, load_class_map
+from vpr.runtime.onnx_model import METADATA_KEY
+from vpr.runtime.segmenter import SEGMENTER_FORMAT, Segmenter
 
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper  # noqa: E402

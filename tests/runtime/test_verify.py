@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from vpr.runtime.classes import CLASS_IDS
-from vpr.runtime.verify import REASONS, Structure, VerifyConfig, _fit, verify
+from vpr.runtime.rigid_fit import fit_rigid
+from vpr.runtime.verify import REASONS, Structure, VerifyConfig, verify
 
 LANDMARKS = [CLASS_IDS[n] for n in ("building", "vegetation", "pole", "car", "traffic_sign", "fence")]
 
@@ -205,14 +206,14 @@ def test_vectorised_fit_equals_slow_reference(dof):
     c = q @ rotation([0.2, 1, 0.1], 30).T + rng.normal(0, 0.4, (b, n, 3)) + [1, 0.2, -2]  # noisy, not exact
     w = rng.uniform(0.1, 1.0, (b, n))
     w[0, :4] = 0.0  # some correspondences out
-    rot, trans = _fit(q, c, w, dof)
+    rot, trans = fit_rigid(q, c, w, dof)
     for i in range(b):
         r_ref, t_ref = _reference_fit(q[i], c[i], w[i], dof)
         np.testing.assert_allclose(rot[i], r_ref, atol=1e-5)
         np.testing.assert_allclose(trans[i], t_ref, atol=1e-4)
         assert np.linalg.det(rot[i]) == pytest.approx(1.0)
     # an item with no weight gets the identity
-    r0, t0 = _fit(q[:1], c[:1], np.zeros((1, n)), dof)
+    r0, t0 = fit_rigid(q[:1], c[:1], np.zeros((1, n)), dof)
     np.testing.assert_allclose(r0[0], np.eye(3)) and np.testing.assert_allclose(t0[0], 0, atol=1e-12)
 
 
