@@ -43,6 +43,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vpr.baselines.base import as_frames, check_training_set, l2_normalise, rgb_of
+from vpr.runtime.files import atomic_path, check_format
 from vpr.runtime.frame import Frame
 
 BOW_FORMAT = "graphvpr-bow"
@@ -437,7 +438,6 @@ class BagOfWords:
         """The vocabulary, idf weights and config as one ``.npz``."""
         tree = self._tree()
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         meta = {
             "format": BOW_FORMAT,
             "format_version": BOW_FORMAT_VERSION,
@@ -445,7 +445,7 @@ class BagOfWords:
             "depth": tree.depth,
             "train_info": self.train_info,
         }
-        with path.open("wb") as f:
+        with atomic_path(path) as tmp, tmp.open("wb") as f:
             np.savez(
                 f, centres=tree.centres, children=tree.children, word=tree.word, idf=self.idf, meta=json.dumps(meta)
             )
@@ -462,11 +462,7 @@ class BagOfWords:
                 arrays = {k: a[k] for k in ("centres", "children", "word", "idf")}
         except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
             raise ValueError(f"{path} is not a bag-of-words file from BagOfWords.save: {exc}") from exc
-        if meta.get("format") != BOW_FORMAT or meta.get("format_version") != BOW_FORMAT_VERSION:
-            raise ValueError(
-                f"{path} has format {meta.get('format')!r} version {meta.get('format_version')!r}; "
-                f"expected {BOW_FORMAT!r} version {BOW_FORMAT_VERSION}"
-            )
+        check_format(meta, path, BOW_FORMAT, BOW_FORMAT_VERSION, "a bag-of-words file from BagOfWords.save")
         bow = cls(BoWConfig(**meta["config"]))
         bow.tree = VocabularyTree(arrays["centres"], arrays["children"], arrays["word"], int(meta["depth"]))
         bow.idf = arrays["idf"]

@@ -8,8 +8,8 @@ BatchNorm and ReLU:
     conv1 5x5/2 (32) -> max-pool 2 -> conv2 3x3 (64) -> max-pool 2 -> conv3 3x3 (96)
     -> conv4 3x3 (128) -> conv5 3x3 (128)                      at 128x96 input: conv5 is 16x12
 
-Frames are resized (``cv2.INTER_AREA``) to ``width x height`` (default 128x96: one training epoch of
-750 frames takes about 5-10 s on 2 cores) and mapped to ``(rgb / 255 - 0.45) / 0.25``
+Frames are resized (``cv2.INTER_AREA``) to ``width x height`` (default 128x96; the training times are
+in ``bench/vpr_compare.md``'s methods table) and mapped to ``(rgb / 255 - 0.45) / 0.25``
 (``input_norm="fixed"``, a fixed mean and deviation as the original networks use) or standardised per
 image and channel (``"image"``). Augmentation (``augment=True``, training only, the same for both):
 contrast about the image mean in [0.7, 1.3], brightness gain in [0.6, 1.4], per-channel gain in
@@ -53,21 +53,29 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import ClassVar, TypeVar
 
-import cv2
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 from tqdm import tqdm
 
-from vpr.baselines.base import DenseCosine, as_frames, check_training_set, rgb_of
+from vpr.baselines.base import DenseCosine, as_frames, check_training_set
+from vpr.baselines.cnn_training import (
+    INPUT_NORMS,
+    augment,
+    kmeans,
+    normalise,
+    place_batches,
+    preprocess,
+    ranking_loss,
+    squared_distances,
+)
+from vpr.runtime.files import atomic_path, check_format
 from vpr.runtime.frame import Frame
 
 CNN_FORMAT = "graphvpr-baseline-cnn"
 CNN_FORMAT_VERSION = 1
 BACKBONE_WIDTHS = (32, 64, 96, 128, 128)
-_MEAN, _STD = 0.45, 0.25
-INPUT_NORMS = ("image", "fixed")
 
 
 @dataclass(frozen=True)
@@ -95,6 +103,11 @@ class CNNConfig:
         if self.input_norm not in INPUT_NORMS:
             raise ValueError(f"unknown input_norm {self.input_norm!r}; valid: {', '.join(INPUT_NORMS)}")
 
+    @property
+    def descriptor_dim(self) -> int:
+        """Length of the method's descriptor."""
+        raise NotImplementedError
+
 
 @dataclass(frozen=True)
 class AMOSNetConfig(CNNConfig):
@@ -107,6 +120,11 @@ class AMOSNetConfig(CNNConfig):
         super().__post_init__()
         if self.batch_size < 2 or self.grid < 1 or self.hidden < 1 or not 0 <= self.dropout < 1:
             raise ValueError("batch_size must be >= 2, grid and hidden >= 1, dropout in [0, 1)")
+
+    @property
+    def descriptor_dim(self) -> int:
+        """conv5's channels in each of ``grid x grid`` cells."""
+        return BACKBONE_WIDTHS[-1] * self.grid**2
 
 
 @dataclass(frozen=True)
@@ -124,6 +142,11 @@ class NetVLADConfig(CNNConfig):
             raise ValueError("clusters and hard_negatives must be >= 1, places_per_batch and frames_per_place >= 2")
         if self.margin <= 0 or self.init_descriptors < self.clusters:
             raise ValueError("margin must be > 0 and init_descriptors >= clusters")
+
+    @property
+    def descriptor_dim(self) -> int:
+        """conv5's channels for each of ``clusters`` centres."""
+        return BACKBONE_WIDTHS[-1] * self.clusters
 
 
 # ------------------------------------------------------------------------------------------ layers
@@ -221,107 +244,6 @@ class NetVLADModel(nn.Module):
     descriptor = forward
 
 
-# ------------------------------------------------------------------------------------------ data
-
-
-def preprocess(
-    frames: Sequence[Frame], width: int, height: int, progress: bool = False, what: str = ""
-) -> torch.Tensor:
-    """``(N, 3, height, width)`` uint8 tensor of the frames' RGB, resized with ``cv2.INTER_AREA``."""
-    out = np.empty((len(frames), 3, height, width), np.uint8)
-    for i, f in enumerate(tqdm(frames, desc=what or "loading", unit="frame", disable=not progress)):
-        rgb = rgb_of(f)
-        if rgb.shape[:2] != (height, width):
-            rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
-        out[i] = rgb.transpose(2, 0, 1)
-    return torch.from_numpy(out)
-
-
-def normalise(images: torch.Tensor, mode: str = "fixed") -> torch.Tensor:
-    """The networks' float input of images (uint8, or float in [0, 1]): ``"image"`` standardises each
-    image's channels to zero mean and unit deviation, ``"fixed"`` maps ``v`` to ``(v - 0.45) / 0.25``."""
-    x = images.float() / 255.0 if images.dtype == torch.uint8 else images
-    if mode == "fixed":
-        return (x - _MEAN) / _STD
-    if mode == "image":
-        mean = x.mean(dim=(2, 3), keepdim=True)
-        return (x - mean) / x.std(dim=(2, 3), keepdim=True).clamp_min(1e-3)
-    raise ValueError(f"unknown input normalisation {mode!r}; valid: {', '.join(INPUT_NORMS)}")
-
-
-def augment(images: torch.Tensor, shift: int, gen: torch.Generator) -> torch.Tensor:
-    """Photometric jitter and a random translation of a uint8 batch (module docstring): floats in
-    [0, 1], for ``normalise``."""
-    x = images.float() / 255.0
-    b = len(x)
-
-    def uniform(lo: float, hi: float, *shape: int) -> torch.Tensor:
-        return lo + (hi - lo) * torch.rand(b, *shape, generator=gen)
-
-    mean = x.mean(dim=(1, 2, 3), keepdim=True)
-    x = (x - mean) * uniform(0.7, 1.3, 1, 1, 1) + mean
-    x = x * uniform(0.6, 1.4, 1, 1, 1) * uniform(0.9, 1.1, 3, 1, 1)
-    x = x.clamp(0.0, 1.0) ** uniform(0.7, 1.5, 1, 1, 1)
-    if shift > 0:
-        h, w = x.shape[2:]
-        padded = F.pad(x, (shift, shift, shift, shift), mode="replicate")
-        offs = torch.randint(0, 2 * shift + 1, (b, 2), generator=gen).tolist()
-        x = torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(offs)])
-    return x
-
-
-def place_batches(places: np.ndarray, per_batch: int, per_place: int, rng: np.random.Generator) -> list[np.ndarray]:
-    """One epoch of P x K batches: ``per_batch`` places (with at least two frames) with ``per_place``
-    frames each (without replacement where the place has enough); about one visit per training frame."""
-    groups = {int(p): np.flatnonzero(places == p) for p in np.unique(places)}
-    usable = [p for p, idx in groups.items() if len(idx) >= 2]
-    if len(usable) < 2:
-        raise ValueError("the ranking loss needs at least two places with two or more training frames each")
-    p_batch = min(per_batch, len(usable))
-    n_batches = max(1, math.ceil(len(places) / (p_batch * per_place)))
-    out = []
-    for _ in range(n_batches):
-        chosen = rng.choice(usable, p_batch, replace=False)
-        idx = [rng.choice(groups[int(p)], per_place, replace=len(groups[int(p)]) < per_place) for p in chosen]
-        out.append(np.concatenate(idx))
-    return out
-
-
-def ranking_loss(
-    d2: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor, margin: float, hard: int
-) -> torch.Tensor:
-    """NetVLAD's triplet ranking loss of anchors ``[A]`` against candidates ``[M]``: squared distances
-    ``d2 [A, M]``, masks of each anchor's positives and negatives; per anchor the sum of the ``hard``
-    largest ``max(0, min_pos d2 + margin - d2_neg)``, averaged over anchors with both. 0 if none has."""
-    big = torch.finfo(d2.dtype).max
-    best_pos = torch.where(positive, d2, torch.full_like(d2, big)).min(1).values  # [A]
-    terms = torch.where(negative, F.relu(best_pos[:, None] + margin - d2), torch.zeros_like(d2))
-    valid = positive.any(1) & negative.any(1)
-    if not valid.any():
-        return d2.sum() * 0.0
-    k = min(hard, d2.shape[1])
-    return terms[valid].topk(k, dim=1).values.sum(1).mean()
-
-
-def squared_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``|a_i - b_j|^2`` of unit rows: ``2 - 2 a_i . b_j`` (clamped at 0)."""
-    return (2.0 - 2.0 * a @ b.T).clamp_min(0.0)
-
-
-@torch.no_grad()
-def kmeans(x: torch.Tensor, k: int, gen: torch.Generator, iterations: int = 25) -> torch.Tensor:
-    """Lloyd's k-means of rows ``x`` seeded by ``k`` distinct random rows; an emptied cluster keeps its
-    centre."""
-    centres = x[torch.randperm(len(x), generator=gen)[:k]].clone()
-    for _ in range(iterations):
-        assign = torch.cdist(x, centres).argmin(1)
-        for j in range(k):
-            members = x[assign == j]
-            if len(members):
-                centres[j] = members.mean(0)
-    return centres
-
-
 # ------------------------------------------------------------------------------------------ methods
 
 T = TypeVar("T", bound="_CNNDescriptor")
@@ -362,8 +284,8 @@ class _CNNDescriptor(DenseCosine):
     # -- the common part
     @property
     def dim(self) -> int:
-        """Length of the descriptor."""
-        raise NotImplementedError
+        """Length of the descriptor (``config.descriptor_dim``)."""
+        return self.config.descriptor_dim
 
     def _net_or_raise(self) -> nn.Module:
         if self.net is None:
@@ -388,7 +310,6 @@ class _CNNDescriptor(DenseCosine):
         if has_val and val_places is None:
             raise ValueError("val_frames need val_places")
         vp = check_training_set(val_frames, val_places) if has_val else None
-        val: tuple[torch.Tensor, np.ndarray] | None = None
         c = self.config
         threads = torch.get_num_threads()
         torch.set_num_threads(c.threads)
@@ -396,41 +317,15 @@ class _CNNDescriptor(DenseCosine):
             t0 = time.perf_counter()
             torch.manual_seed(c.seed)
             gen = torch.Generator().manual_seed(c.seed)
-            rng = np.random.default_rng(c.seed)
             images = preprocess(frames, c.width, c.height, progress, f"{self.name}: frames")
-            if has_val:
-                assert val_frames is not None and vp is not None
+            val = None
+            if val_frames is not None and vp is not None:
                 val = (preprocess(val_frames, c.width, c.height, progress, f"{self.name}: val frames"), vp)
             self.classes = sorted(set(p.tolist()))
             self.train_info = {}
             net = self._make_net(p)
             self._prepare(net, images, p, gen)
-            opt = torch.optim.Adam(net.parameters(), lr=c.lr, weight_decay=c.weight_decay)
-            epochs = [self._batches(p, rng) for _ in range(c.epochs)]
-            bar = tqdm(total=sum(map(len, epochs)), desc=f"{self.name}: training", unit="step", disable=not progress)
-            best: tuple[float, int, dict] | None = None
-            self.history = []
-            for epoch, batches in enumerate(epochs, 1):
-                net.train()
-                losses = []
-                for idx in batches:
-                    x = normalise(augment(images[idx], c.shift, gen) if c.augment else images[idx], c.input_norm)
-                    loss = self._loss(net, x, torch.from_numpy(p[idx]))
-                    opt.zero_grad()
-                    loss.backward()
-                    opt.step()
-                    losses.append(float(loss.detach()))
-                    bar.update(1)
-                row = {"epoch": epoch, "train_loss": float(np.mean(losses))}
-                if val is not None:
-                    net.eval()
-                    v = row["val_loss"] = float(self._val_loss(net, (images, p), val))
-                    # a tie goes to the later epoch; an undefined loss (no usable validation frame) selects nothing
-                    if math.isfinite(v) and (best is None or v <= best[0]):
-                        best = (v, epoch, {k: t.clone() for k, t in net.state_dict().items()})
-                self.history.append(row)
-                bar.set_postfix({k: f"{v:.3f}" for k, v in row.items() if k != "epoch"})
-            bar.close()
+            best = self._train(net, (images, p), val, gen, progress)
             if best is not None:
                 net.load_state_dict(best[2])
             self.net = net.eval()
@@ -446,14 +341,57 @@ class _CNNDescriptor(DenseCosine):
             torch.set_num_threads(threads)
         return self
 
+    def _train(
+        self,
+        net: nn.Module,
+        train: tuple[torch.Tensor, np.ndarray],
+        val: tuple[torch.Tensor, np.ndarray] | None,
+        gen: torch.Generator,
+        progress: bool,
+    ) -> tuple[float, int, dict] | None:
+        """Adam for ``config.epochs`` epochs on ``train`` (images, places); the history in ``self.history``.
+        Returns the (validation loss, epoch, weights) of the best epoch, None without validation."""
+        c = self.config
+        images, p = train
+        rng = np.random.default_rng(c.seed)
+        opt = torch.optim.Adam(net.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+        epochs = [self._batches(p, rng) for _ in range(c.epochs)]
+        bar = tqdm(total=sum(map(len, epochs)), desc=f"{self.name}: training", unit="step", disable=not progress)
+        best: tuple[float, int, dict] | None = None
+        self.history = []
+        for epoch, batches in enumerate(epochs, 1):
+            net.train()
+            losses = []
+            for idx in batches:
+                x = normalise(augment(images[idx], c.shift, gen) if c.augment else images[idx], c.input_norm)
+                loss = self._loss(net, x, torch.from_numpy(p[idx]))
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                losses.append(float(loss.detach()))
+                bar.update(1)
+            row = {"epoch": epoch, "train_loss": float(np.mean(losses))}
+            if val is not None:
+                net.eval()
+                v = row["val_loss"] = float(self._val_loss(net, train, val))
+                # a tie goes to the later epoch; an undefined loss (no usable validation frame) selects nothing
+                if math.isfinite(v) and (best is None or v <= best[0]):
+                    best = (v, epoch, {k: t.clone() for k, t in net.state_dict().items()})
+            self.history.append(row)
+            bar.set_postfix({k: f"{v:.3f}" for k, v in row.items() if k != "epoch"})
+        bar.close()
+        return best
+
+    def _batched(self, fn: Callable[[torch.Tensor], torch.Tensor], images: torch.Tensor) -> torch.Tensor:
+        """``fn`` of the normalised images, 64 at a time, concatenated (``images`` must not be empty)."""
+        return torch.cat([fn(normalise(images[s : s + 64], self.config.input_norm)) for s in range(0, len(images), 64)])
+
     @torch.inference_mode()
-    def _describe_images(self, images: torch.Tensor, batch_size: int = 64) -> np.ndarray:
+    def _describe_images(self, images: torch.Tensor) -> np.ndarray:
         net = self._net_or_raise().eval()
-        out = [
-            net.descriptor(normalise(images[s : s + batch_size], self.config.input_norm))
-            for s in range(0, len(images), batch_size)
-        ]
-        return torch.cat(out).numpy().astype(np.float32) if out else np.zeros((0, self.dim), np.float32)
+        if len(images) == 0:
+            return np.zeros((0, self.dim), np.float32)
+        return self._batched(net.descriptor, images).numpy().astype(np.float32)
 
     def describe(self, frames: Sequence[Frame]) -> np.ndarray:
         """``[N, D]`` float32 unit descriptors (on the current torch thread count)."""
@@ -463,20 +401,20 @@ class _CNNDescriptor(DenseCosine):
     def save(self, path: str | Path) -> Path:
         net = self._net_or_raise()
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(
-            {
-                "format": CNN_FORMAT,
-                "format_version": CNN_FORMAT_VERSION,
-                "kind": self.name,
-                "config": asdict(self.config),
-                "state_dict": net.state_dict(),
-                "classes": self.classes,
-                "history": self.history,
-                "train_info": self.train_info,
-            },
-            path,
-        )
+        with atomic_path(path) as tmp:
+            torch.save(
+                {
+                    "format": CNN_FORMAT,
+                    "format_version": CNN_FORMAT_VERSION,
+                    "kind": self.name,
+                    "config": asdict(self.config),
+                    "state_dict": net.state_dict(),
+                    "classes": self.classes,
+                    "history": self.history,
+                    "train_info": self.train_info,
+                },
+                tmp,
+            )
         return path
 
     @classmethod
@@ -488,10 +426,9 @@ class _CNNDescriptor(DenseCosine):
             ckpt = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises several types for a file that is not a checkpoint
             raise ValueError(f"{path} is not a readable torch checkpoint: {exc}") from exc
-        if not isinstance(ckpt, dict) or ckpt.get("format") != CNN_FORMAT:
-            raise ValueError(f"{path} is not a CNN baseline checkpoint (format {CNN_FORMAT!r})")
-        if ckpt.get("format_version") != CNN_FORMAT_VERSION:
-            raise ValueError(f"{path} has format version {ckpt.get('format_version')!r}, expected {CNN_FORMAT_VERSION}")
+        check_format(
+            ckpt if isinstance(ckpt, dict) else {}, path, CNN_FORMAT, CNN_FORMAT_VERSION, "a CNN baseline checkpoint"
+        )
         if ckpt.get("kind") != cls.name:
             raise ValueError(f"{path} holds a {ckpt.get('kind')!r} model, not {cls.name!r}")
         out = cls(cls.config_class(**ckpt["config"]))
@@ -510,10 +447,6 @@ class AMOSNetLike(_CNNDescriptor):
     name = "amosnet"
     config_class = AMOSNetConfig
     config: AMOSNetConfig
-
-    @property
-    def dim(self) -> int:
-        return BACKBONE_WIDTHS[-1] * self.config.grid**2
 
     def _make_net(self, places: np.ndarray) -> nn.Module:
         return AMOSNetModel(len(self.classes), self.config)
@@ -538,10 +471,7 @@ class AMOSNetLike(_CNNDescriptor):
         keep = t >= 0
         if not keep.any():
             return float("nan")
-        logits = torch.cat(
-            [net(normalise(images[s : s + 64], self.config.input_norm)) for s in range(0, len(images), 64)]
-        )
-        return float(F.cross_entropy(logits[keep], t[keep]))
+        return float(F.cross_entropy(self._batched(net, images)[keep], t[keep]))
 
 
 class NetVLADLike(_CNNDescriptor):
@@ -550,10 +480,6 @@ class NetVLADLike(_CNNDescriptor):
     name = "netvlad"
     config_class = NetVLADConfig
     config: NetVLADConfig
-
-    @property
-    def dim(self) -> int:
-        return BACKBONE_WIDTHS[-1] * self.config.clusters
 
     def _make_net(self, places: np.ndarray) -> nn.Module:
         return NetVLADModel(self.config)
@@ -586,12 +512,7 @@ class NetVLADLike(_CNNDescriptor):
 
     @torch.inference_mode()
     def _val_loss(self, net, train, val) -> float:
-        def describe(images: torch.Tensor) -> torch.Tensor:
-            return torch.cat(
-                [net(normalise(images[s : s + 64], self.config.input_norm)) for s in range(0, len(images), 64)]
-            )
-
-        dt, dv = describe(train[0]), describe(val[0])
+        dt, dv = self._batched(net, train[0]), self._batched(net, val[0])
         pt, pv = torch.from_numpy(train[1]), torch.from_numpy(val[1])
         same = pv[:, None] == pt[None, :]
         return float(
@@ -599,6 +520,6 @@ class NetVLADLike(_CNNDescriptor):
         )
 
 
-def method_classes() -> dict[str, Callable[..., _CNNDescriptor]]:
+def method_classes() -> dict[str, type[_CNNDescriptor]]:
     """The CNN baselines by name."""
     return {AMOSNetLike.name: AMOSNetLike, NetVLADLike.name: NetVLADLike}

@@ -1,7 +1,7 @@
 """Benchmark: graph construction, the paper's literal pairwise method against our O(H*W) fast path.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/graph_construction.py            # ~2 minutes
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/graph_construction.py --quick    # skip the 1-minute row
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/graph_construction.py
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/graph_construction.py --quick    # skip the slowest row
 
 One core (OpenCV and BLAS on one thread), both methods in the same run, the same frames. Rows: the
 real SYNTHIA frame from ../shared (1280x760; classes void and sky ignored; it has no depth image, so a
@@ -105,7 +105,7 @@ def world_rows(frames: int) -> list[tuple]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description="Literal vs fast graph construction, one core.")
-    ap.add_argument("--quick", action="store_true", help="skip the SYNTHIA row without area filter (~1 min)")
+    ap.add_argument("--quick", action="store_true", help="skip the SYNTHIA row without area filter (the slowest)")
     ap.add_argument("--frames", type=int, default=16, help="frames of the tiny world to time")
     args = ap.parse_args()
     cv2.setNumThreads(1)

@@ -27,14 +27,13 @@ The world's seed must be one no shipped model was trained or calibrated on (``do
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from vpr.baselines.report import TRAINING_SEEDS, fmt, head, publish
 from vpr.runtime import default_model_path, default_segmenter_path
 from vpr.runtime.db_cli import build_db, evaluate_db
 from vpr.runtime.frame import Frame, FrameMeta, Intrinsics
@@ -44,7 +43,6 @@ from vpr.runtime.readers.rosbag import RosbagDataset, write_rosbag1, write_rosba
 from vpr.runtime.readers.tum import TumDataset, write_tum
 from vpr.runtime.segmenter import Segmenter
 
-TRAINING_SEEDS = {0, 7, 31, 201, 202, 203, 204}  # training and calibration worlds (docs/default-model.md)
 KEYS = ("recall@1", "recall@5", "recall@100%precision", "pose_error_m_median", "localised@1m10deg")
 READ_FORMATS = ("rosbag2 sqlite3", "rosbag2 mcap", "rosbag1")
 
@@ -72,21 +70,21 @@ def write_recordings(world: Path, out: Path) -> dict[tuple[str, str], tuple[Path
 def recall_rows(paths: dict, work: Path, seg: Segmenter, progress: bool) -> list[dict]:
     """Night against the day map, per format and mode."""
     rows = []
-    for fmt in RECORDINGS:
-        (day, k), (night, _) = paths[(fmt, "day")], paths[(fmt, "night")]
+    for form in RECORDINGS:
+        (day, k), (night, _) = paths[(form, "day")], paths[(form, "night")]
         opened = {
             c: RosbagDataset(p, progress=False)
-            if fmt == "rosbag2"
-            else TumDataset(p, intrinsics=k, depth_scale=TUM_SCALES[fmt])
+            if form == "rosbag2"
+            else TumDataset(p, intrinsics=k, depth_scale=TUM_SCALES[form])
             for c, p in (("day", day), ("night", night))
         }
-        db = build_db(opened["day"], work / f"map-{fmt}.npz", segmenter=seg, progress=progress, force=True)
+        db = build_db(opened["day"], work / f"map-{form}.npz", segmenter=seg, progress=progress, force=True)
         for verify in (False, True):
             m = evaluate_db(opened["night"], db, segmenter=seg, verify=verify, truth="pose",
                             tolerance=PoseTolerance(5.0), progress=progress)  # fmt: skip
-            rows.append({"format": fmt, "mode": "verified" if verify else "embedding", "queries": len(opened["night"]),
+            rows.append({"format": form, "mode": "verified" if verify else "embedding", "queries": len(opened["night"]),
                          "map": len(opened["day"]), **{key: m[key] for key in KEYS}})  # fmt: skip
-            print(f"{fmt:8s} {rows[-1]['mode']:9s} R@1 {m['recall@1']:.3f}", flush=True)
+            print(f"{form:8s} {rows[-1]['mode']:9s} R@1 {m['recall@1']:.3f}", flush=True)
     return rows
 
 
@@ -115,8 +113,8 @@ def read_rows(n: int, work: Path) -> list[dict]:
         "rosbag1": write_rosbag1(frames, work / "speed.bag"),
     }
     rows = []
-    for fmt in READ_FORMATS:
-        path = paths[fmt]
+    for form in READ_FORMATS:
+        path = paths[form]
         size = sum(p.stat().st_size for p in path.rglob("*")) if path.is_dir() else path.stat().st_size
         best_open, best_read = float("inf"), float("inf")
         for _ in range(3):
@@ -129,14 +127,10 @@ def read_rows(n: int, work: Path) -> list[dict]:
             t2 = time.perf_counter()
             ds.close()
             best_open, best_read = min(best_open, t1 - t0), min(best_read, t2 - t1)
-        rows.append({"format": fmt, "frames": len(ds), "mb": size / 1e6, "open_s": best_open,
+        rows.append({"format": form, "frames": len(ds), "mb": size / 1e6, "open_s": best_open,
                      "fps": len(ds) / best_read, "fps_with_open": len(ds) / (best_open + best_read)})  # fmt: skip
-        print(f"{fmt:16s} {rows[-1]['fps']:.0f} frames/s", flush=True)
+        print(f"{form:16s} {rows[-1]['fps']:.0f} frames/s", flush=True)
     return rows
-
-
-def fmt(v) -> str:
-    return "-" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
 
 
 def main() -> int:
@@ -163,11 +157,9 @@ def main() -> int:
     minutes = (time.time() - t0) / 60
 
     lines = [
-        "# Recordings (`bench/recordings.py`)",
-        "",
-        f"Command: `python bench/recordings.py {args.world} --out {args.out}`, {time.strftime('%Y-%m-%d')}, "
-        f"{platform.machine()}, {minutes:.1f} min.",
-        "",
+        *head(
+            "Recordings (`bench/recordings.py`)", f"python bench/recordings.py {args.world} --out {args.out}", minutes
+        ),
         f"World: `{args.world.name}` (`vpr-sim`, seed {seed}; no shipped model was trained or calibrated on it). "
         f"Model `{Path(default_model_path()).name}`, segmenter `{seg.info.model_id}`.",
         "",
@@ -200,9 +192,7 @@ def main() -> int:
         ),
         "",
     ]
-    args.out.write_text("\n".join(lines))
-    args.out.with_suffix(".json").write_text(json.dumps({"seed": seed, "recall": recall, "read": speed}, indent=1))
-    print("\n".join(lines))
+    publish("\n".join(lines), args.out, {"seed": seed, "recall": recall, "read": speed})
     return 0
 
 

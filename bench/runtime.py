@@ -28,9 +28,15 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")  # numpy's BLAS on one core (the database table); torch is set below
+from vpr.baselines import placedb_timing
+from vpr.baselines.report import publish
+
+if TYPE_CHECKING:
+    from vpr.export.exporter import ExportReport
+
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _median_ms(fn: Callable[[dict], object], inputs: list, repeats: int) -> float:
@@ -45,7 +51,7 @@ def _median_ms(fn: Callable[[dict], object], inputs: list, repeats: int) -> floa
     return 1e3 * statistics.median(times)
 
 
-def _checkpoint(path: Path) -> Path:
+def seeded_checkpoint(path: Path) -> Path:
     """A checkpoint of the default model size with seeded weights (what the latency depends on)."""
     import torch
 
@@ -105,7 +111,7 @@ print(json.dumps({"medians_ms": runs, "torch_loaded": "torch" in sys.modules}))
 """
 
 
-def _lean_latency(model: Path, repeats: int) -> list[str]:
+def lean_latency(model: Path, repeats: int) -> list[str]:
     """Batch-1 latency as a robot board sees it: ``Embedder`` in a fresh process without torch."""
     import json
     import subprocess
@@ -126,6 +132,101 @@ def _lean_latency(model: Path, repeats: int) -> list[str]:
     ]
 
 
+def session(path: Path, threads: int) -> Any:
+    """An onnxruntime session of ``path`` on ``threads`` threads, denormals flushed as the runtime's
+    ``Embedder`` does."""
+    import onnxruntime as ort
+
+    o = ort.SessionOptions()
+    o.intra_op_num_threads = threads
+    o.inter_op_num_threads = 1
+    o.add_session_config_entry("session.set_denormal_as_zero", "1")
+    return ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"])
+
+
+def embed_latency(net: Any, fp32: Path, singles: list[dict], batches: list[dict], repeats: int) -> list[str]:
+    """Table (1) without its title: onnxruntime fp32 and torch eager per thread count and batch size."""
+    import torch
+
+    def torch_fn(x: dict) -> None:
+        with torch.inference_mode():
+            net(*(torch.from_numpy(x[k]) for k in ("features", "mask", "adjacency")))
+
+    lines = ["| threads | batch | onnxruntime fp32 | torch eager | torch / ORT |", "|---|---|---|---|---|"]
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        s = session(fp32, threads)
+
+        def ort_fn(x: dict, s: Any = s) -> None:
+            s.run(["embedding"], x)
+
+        for batch, inputs in ((1, singles), (32, batches)):
+            reps = repeats if batch == 1 else max(20, repeats // 10)
+            o = _median_ms(ort_fn, inputs, reps)
+            t = _median_ms(torch_fn, inputs, reps)
+            lines.append(f"| {threads} | {batch} | {o:.3f} | {t:.3f} | {t / o:.1f}x |")
+    torch.set_num_threads(1)
+    return lines
+
+
+def int8_table(
+    fp32: ExportReport, int8: ExportReport, singles: list[dict], batches: list[dict], repeats: int
+) -> list[str]:
+    """Table (2): file size, batch-1 latency on one thread and cosine to fp32 of the int8 model."""
+    import numpy as np
+
+    sq, sf = session(int8.path, 1), session(fp32.path, 1)
+    a = np.concatenate([sq.run(["embedding"], x)[0] for x in batches])
+    b = np.concatenate([sf.run(["embedding"], x)[0] for x in batches])
+    cos = np.sum(a * b, axis=1)
+    lq = _median_ms(lambda x: sq.run(["embedding"], x), singles, repeats)
+    lf = _median_ms(lambda x: sf.run(["embedding"], x), singles, repeats)
+    return [
+        "",
+        "fp32 vs int8 (onnxruntime dynamic quantisation, per tensor), batch 1, one thread",
+        "",
+        "| model | file MB | latency ms | cosine to fp32 (min / mean) |",
+        "|---|---|---|---|",
+        f"| fp32 | {fp32.bytes / 1e6:.2f} | {lf:.3f} | 1 / 1 |",
+        f"| int8 | {int8.bytes / 1e6:.2f} | {lq:.3f} | {cos.min():.4f} / {cos.mean():.4f} |",
+    ]
+
+
+def model_tables(checkpoint: Path | None, repeats: int) -> list[str]:
+    """Tables (1) and (2) and the lean runtime's latency, of ``checkpoint`` (None: seeded weights) exported
+    to fp32 and int8 in a temporary folder."""
+    from vpr.export.exporter import ExportConfig, export_model, parity_graphs
+    from vpr.models.evaluate import load_checkpoint
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt = checkpoint or seeded_checkpoint(Path(tmp) / "bench.pt")
+        fp32 = export_model(ckpt, Path(tmp) / "fp32.onnx")
+        int8 = export_model(ckpt, Path(tmp) / "int8.onnx", ExportConfig(int8=True, min_int8_cosine=-1.0))
+        net, ck = load_checkpoint(ckpt)
+        g = parity_graphs(ck["kmax"], net.config.in_channels, seed=1)
+        singles = [{k: v[i : i + 1] for k, v in g.items()} for i in range(len(g["mask"]))]
+        batches = [{k: v[s : s + 32] for k, v in g.items()} for s in range(0, len(g["mask"]) - 31, 17)]
+        return [
+            f"Embedding latency, ms (hidden {net.config.hidden}, GRU {net.config.gru_size}, kmax {ck['kmax']}, "
+            f"{net.config.embedding_dim}-d; weights: {checkpoint or 'seeded, untrained'})",
+            "",
+            *embed_latency(net, fp32.path, singles, batches, repeats),
+            *int8_table(fp32, int8, singles, batches, repeats),
+            "",
+            *lean_latency(fp32.path, repeats),
+        ]
+
+
+def database_table(db_sizes: str, repeats: int) -> list[str]:
+    """Table (3): ``vpr.baselines.placedb_timing`` at each size, one thread."""
+    sizes = [int(s) for s in db_sizes.split(",") if s.strip()]
+    rows = placedb_timing.run(sizes, dim=256, queries=min(200, repeats), k=5, threads=1)
+    installed = placedb_timing.import_faiss() is not None
+    faiss = "faiss-cpu installed" if installed else "faiss-cpu not installed: its columns are left out"
+    title = f"Place database, d=256, k=5, one thread (bench/placedb.py; {faiss})"
+    return ["", title, "", placedb_timing.table(rows)]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description="Runtime benchmark: ORT vs torch, fp32 vs int8, database vs faiss.")
     ap.add_argument("--checkpoint", type=Path, help="a vpr-train checkpoint (default: seeded default-size weights)")
@@ -133,87 +234,20 @@ def main() -> None:
     ap.add_argument("--db-sizes", default="10000,100000", help="database sizes (comma-separated)")
     ap.add_argument("--out", type=Path, help="also write the tables to this markdown file")
     args = ap.parse_args()
-
-    import numpy as np
+    for var in BLAS_THREADS:
+        os.environ.setdefault(var, "1")  # numpy's BLAS on one core (the database table), before numpy loads
     import onnxruntime as ort
     import torch
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import placedb as db_bench
-
-    from vpr.export.exporter import ExportConfig, export_model, parity_graphs
-    from vpr.models.evaluate import load_checkpoint
 
     torch.set_flush_denormal(True)  # the same treatment of denormals as onnxruntime gets: a fair race
     lines = [
         f"Runtime benchmark ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"onnxruntime {ort.__version__}, torch {torch.__version__}); median of {args.repeats} calls.",
         "",
+        *model_tables(args.checkpoint, args.repeats),
+        *database_table(args.db_sizes, args.repeats),
     ]
-    with tempfile.TemporaryDirectory() as tmp:
-        ckpt = args.checkpoint or _checkpoint(Path(tmp) / "bench.pt")
-        fp32 = export_model(ckpt, Path(tmp) / "fp32.onnx")
-        int8 = export_model(ckpt, Path(tmp) / "int8.onnx", ExportConfig(int8=True, min_int8_cosine=-1.0))
-        net, ck = load_checkpoint(ckpt)
-        g = parity_graphs(ck["kmax"], net.config.in_channels, seed=1)
-        singles = [{k: v[i : i + 1] for k, v in g.items()} for i in range(len(g["mask"]))]
-        batches = [{k: v[s : s + 32] for k, v in g.items()} for s in range(0, len(g["mask"]) - 31, 17)]
-
-        def session(path: Path, threads: int) -> ort.InferenceSession:
-            o = ort.SessionOptions()
-            o.intra_op_num_threads = threads
-            o.inter_op_num_threads = 1
-            o.add_session_config_entry("session.set_denormal_as_zero", "1")  # as the runtime's Embedder does
-            return ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"])
-
-        def torch_fn(x: dict) -> None:
-            with torch.inference_mode():
-                net(*(torch.from_numpy(x[k]) for k in ("features", "mask", "adjacency")))
-
-        lines += [
-            f"Embedding latency, ms (hidden {net.config.hidden}, GRU {net.config.gru_size}, kmax {ck['kmax']}, "
-            f"{net.config.embedding_dim}-d; weights: {args.checkpoint or 'seeded, untrained'})",
-            "",
-            "| threads | batch | onnxruntime fp32 | torch eager | torch / ORT |",
-            "|---|---|---|---|---|",
-        ]
-        for threads in (1, 2):
-            torch.set_num_threads(threads)
-            s = session(fp32.path, threads)
-
-            def ort_fn(x: dict, s: ort.InferenceSession = s) -> None:
-                s.run(["embedding"], x)
-
-            for batch, inputs in ((1, singles), (32, batches)):
-                reps = args.repeats if batch == 1 else max(20, args.repeats // 10)
-                o = _median_ms(ort_fn, inputs, reps)
-                t = _median_ms(torch_fn, inputs, reps)
-                lines.append(f"| {threads} | {batch} | {o:.3f} | {t:.3f} | {t / o:.1f}x |")
-        torch.set_num_threads(1)
-        sq, sf = session(int8.path, 1), session(fp32.path, 1)
-        a = np.concatenate([sq.run(["embedding"], x)[0] for x in batches])
-        b = np.concatenate([sf.run(["embedding"], x)[0] for x in batches])
-        cos = np.sum(a * b, axis=1)
-        lq = _median_ms(lambda x: sq.run(["embedding"], x), singles, args.repeats)
-        lf = _median_ms(lambda x: sf.run(["embedding"], x), singles, args.repeats)
-        lines += [
-            "",
-            "fp32 vs int8 (onnxruntime dynamic quantisation, per tensor), batch 1, one thread",
-            "",
-            "| model | file MB | latency ms | cosine to fp32 (min / mean) |",
-            "|---|---|---|---|",
-            f"| fp32 | {fp32.bytes / 1e6:.2f} | {lf:.3f} | 1 / 1 |",
-            f"| int8 | {int8.bytes / 1e6:.2f} | {lq:.3f} | {cos.min():.4f} / {cos.mean():.4f} |",
-        ]
-        lines += ["", *_lean_latency(fp32.path, args.repeats)]
-    sizes = [int(s) for s in args.db_sizes.split(",") if s.strip()]
-    rows = db_bench.run(sizes, dim=256, queries=min(200, args.repeats), k=5, threads=1)
-    faiss = "faiss-cpu installed" if db_bench._import_faiss() else "faiss-cpu not installed: its columns are left out"
-    lines += ["", f"Place database, d=256, k=5, one thread (bench/placedb.py; {faiss})", "", db_bench.table(rows)]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out:
-        args.out.write_text(text)
+    publish("\n".join(lines) + "\n", args.out)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,6 @@ ground truth, one frame per condition.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import sys
@@ -29,21 +28,17 @@ from pathlib import Path
 
 import onnxruntime as ort
 
+from vpr.baselines.protocol import PAPER_DATABASE, PAPER_SETTINGS
+from vpr.baselines.report import fmt, publish
 from vpr.runtime import default_model_path, default_segmenter_path
 from vpr.runtime.classes import colorize
 from vpr.runtime.db_cli import build_db, evaluate_db
 from vpr.runtime.readers import Dataset, open_dataset
 from vpr.runtime.segmenter import Segmenter
 
-DATABASE = ("dawn", "forward")
+DATABASE = PAPER_DATABASE
 #: name -> (query condition, query camera)
-SETTINGS = {
-    "night (cross-condition)": ("night", "forward"),
-    "day (cross-condition)": ("day", "forward"),
-    "fog (cross-condition)": ("fog", "forward"),
-    "left (cross-camera)": ("dawn", "left"),
-    "night + left (both)": ("night", "left"),
-}
+SETTINGS = {f"{name} ({t.kind(DATABASE)})": t for name, t in PAPER_SETTINGS.items()}
 
 
 def segmentation_quality(ds: Dataset, seg: Segmenter, stride: int) -> list[dict]:
@@ -137,10 +132,6 @@ def predictions_png(ds: Dataset, seg: Segmenter, out: Path) -> Path:
     return out
 
 
-def _fmt(v: object) -> str:
-    return f"{v:.3f}" if isinstance(v, float) else str(v)
-
-
 def report(command: str, seg: Segmenter, quality: list[dict], timing: list[dict], rec: list[dict]) -> str:
     lines = [
         f"Segmenter benchmark ({platform.machine()}, onnxruntime {ort.__version__}); segmenter "
@@ -154,7 +145,7 @@ def report(command: str, seg: Segmenter, quality: list[dict], timing: list[dict]
         "| camera | condition | frames | mIoU | pixel accuracy |",
         "|---|---|---:|---:|---:|",
     ]
-    lines += [f"| {q['camera']} | {q['condition']} | {q['frames']} | {_fmt(q['miou'])} | {_fmt(q['pixel_accuracy'])} |"
+    lines += [f"| {q['camera']} | {q['condition']} | {q['frames']} | {fmt(q['miou'])} | {fmt(q['pixel_accuracy'])} |"
               for q in quality]  # fmt: skip
     lines += ["", "Speed per 320x240 frame, ms (median)", "", "| threads | Segmenter.segment | network alone |",
               "|---:|---:|---:|"]  # fmt: skip
@@ -192,12 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     rec = recognition(ds, model, seg, args.work, args.query_stride)
     png = predictions_png(ds, seg, args.out.with_suffix(".png"))
     command = "python bench/segmenter.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    text = report(command, seg, quality, timing, rec)
-    args.out.write_text(text)
-    args.out.with_suffix(".json").write_text(
-        json.dumps({"segmenter": seg.info.model_id, "quality": quality, "speed": timing, "recognition": rec}, indent=1)
-    )
-    print(text + f"\nwrote {args.out}, {args.out.with_suffix('.json')}, {png}")
+    doc = {"segmenter": seg.info.model_id, "quality": quality, "speed": timing, "recognition": rec}
+    publish(report(command, seg, quality, timing, rec), args.out, doc)
+    print(f"wrote {args.out}, {args.out.with_suffix('.json')}, {png}")
     return 0
 
 

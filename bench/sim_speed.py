@@ -1,7 +1,7 @@
 """Benchmark of the simulator: per-condition frame cost, and (with --full) the whole paper preset.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/sim_speed.py          # per-condition table, ~20 s
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/sim_speed.py --full   # and the paper preset (~5 min)
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/sim_speed.py          # per-condition table
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/sim_speed.py --full   # and the paper preset end to end
 
 (one BLAS thread, so the per-frame figures are one core's, as each generator worker runs)
 

@@ -35,6 +35,8 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
+from vpr.runtime.readers.cli import comma_values
+
 ROWS = {
     "gsap": {"pooling": "gsap"},
     "add": {"pooling": "add"},
@@ -124,7 +126,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2, help="runs at a time")
     ap.add_argument("--out", type=Path, default=Path("bench/table4"), help="prefix of the .md/.json results")
     args = ap.parse_args()
-    rows = [r.strip() for r in args.rows.split(",") if r.strip()]
+    rows = comma_values([args.rows]) or []
     bad = [r for r in rows if r not in ROWS]
     if bad:
         ap.error(f"unknown rows {bad}; valid: {', '.join(ROWS)}")

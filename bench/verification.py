@@ -21,13 +21,13 @@ seeds 0 and 7) and calibrated on seed 31: give other seeds.
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
+from vpr.baselines.protocol import PAPER_DATABASE, PAPER_SETTINGS
+from vpr.baselines.report import TRAINING_SEEDS, fmt, head, publish
 from vpr.runtime import default_model_path, default_segmenter_path
 from vpr.runtime.db_cli import evaluate_recognizer
 from vpr.runtime.embedder import Embedder
@@ -37,16 +37,10 @@ from vpr.runtime.readers import Dataset, SimDataset, open_dataset
 from vpr.runtime.recognizer import STAGES, Recognizer
 from vpr.runtime.segmenter import Segmenter
 
-MAP = ("dawn", "forward")
-QUERIES = {
-    "night": ("night", "forward"),
-    "day": ("day", "forward"),
-    "fog": ("fog", "forward"),
-    "left": ("dawn", "left"),
-}
+MAP = PAPER_DATABASE
+QUERIES = {q: PAPER_SETTINGS[q] for q in ("night", "day", "fog", "left")}
 MODES = ("embedding", "verified", "streams")
 LABELS = {"rgbd": "segmenter", "exact": "frame"}  # row name -> Recognizer label source
-TRAINING_SEEDS = {0, 7, 31, 201, 202, 203, 204}  # training and calibration worlds (docs/default-model.md)
 COLUMNS = (
     ("R@1", "recall@1"),
     ("R@5", "recall@5"),
@@ -140,10 +134,6 @@ def plot(curves: dict[tuple[str, str, str], PRCurve], title: str, out: Path) -> 
     return out
 
 
-def fmt(v: float | int | str | None) -> str:
-    return "-" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
-
-
 def mean_rows(rows: list[dict], labels: str) -> list[dict]:
     """Each (query, mode) averaged over the worlds."""
     out = []
@@ -220,11 +210,11 @@ def main() -> int:
     minutes = (time.time() - t0) / 60
 
     lines = [
-        "# Verified localisation (`bench/verification.py`)",
-        "",
-        f"Command: `python bench/verification.py {' '.join(str(w) for w in args.worlds)} --out {args.out}`, "
-        f"{time.strftime('%Y-%m-%d')}, {platform.machine()}, {minutes:.1f} min.",
-        "",
+        *head(
+            "Verified localisation (`bench/verification.py`)",
+            f"python bench/verification.py {' '.join(str(w) for w in args.worlds)} --out {args.out}",
+            minutes,
+        ),
         f"- Worlds: `small` preset, seeds {', '.join(map(str, seeds))} (the graph model and the segmenter were "
         "trained on the `small` worlds of seeds 201-204 and calibrated on seed 31). Map: the `dawn`/`forward` "
         "traversal (400 frames, 40 places); 400 queries per row.",
@@ -262,9 +252,7 @@ def main() -> int:
         "PR curves: " + ", ".join(f"`{png}`" for png in pngs),
         "",
     ]
-    args.out.write_text("\n".join(lines))
-    args.out.with_suffix(".json").write_text(json.dumps({"seeds": seeds, "fitted_on": fitted, "rows": rows}, indent=1))
-    print("\n".join(lines))
+    publish("\n".join(lines), args.out, {"seeds": seeds, "fitted_on": fitted, "rows": rows})
     return 0
 
 

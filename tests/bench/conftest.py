@@ -1,35 +1,24 @@
-"""The benchmark scripts under ``bench/`` are not a package: each test module loads its script by path."""
+"""The benchmark scripts under ``bench/`` are not a package: a test runs one as a program (``bench_script``)
+and tests the steps it calls from their ``vpr`` modules."""
 
 from __future__ import annotations
 
-import importlib.util
+import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable
 from pathlib import Path
-from types import ModuleType
 
 import pytest
 
 BENCH = Path(__file__).resolve().parents[2] / "bench"
 
 
-def _script(name: str) -> Iterator[ModuleType]:
-    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up while the script runs
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop(name, None)
+@pytest.fixture(scope="session")
+def bench_script() -> Callable[..., subprocess.CompletedProcess]:
+    """``run(name, *args)``: ``python bench/NAME.py ARGS`` in a process of its own, its output captured."""
 
+    def run(name: str, *args: str) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, str(BENCH / f"{name}.py"), *args]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=900, check=False)
 
-@pytest.fixture(scope="module")
-def compare() -> Iterator[ModuleType]:
-    """``bench/vpr_compare.py``."""
-    yield from _script("vpr_compare")
-
-
-@pytest.fixture(scope="module")
-def gen() -> Iterator[ModuleType]:
-    """``bench/generalisation.py``."""
-    yield from _script("generalisation")
+    return run

@@ -1,5 +1,5 @@
-"""bench/generalisation.py: the rows it queries, its recall and mIoU on a tiny revisits world, and the
-seeds it refuses as evaluation worlds."""
+"""bench/generalisation.py's steps (vpr.baselines.generalisation): the rows it queries, its recall and mIoU
+on a tiny revisits world, and the seeds it refuses as evaluation worlds."""
 
 from __future__ import annotations
 
@@ -21,7 +21,9 @@ def revisits(tmp_path_factory) -> Path:
     return generate_dataset(cfg, tmp_path_factory.mktemp("rev") / "world", workers=2, progress=False)
 
 
-def test_every_row_is_measured_for_both_label_sources(gen, revisits, tiny_model, tiny_segmenter):
+def test_every_row_is_measured_for_both_label_sources(revisits, tiny_model, tiny_segmenter):
+    from vpr.baselines import generalisation as gen
+    from vpr.baselines.report import TRAINING_SEEDS
     from vpr.runtime.readers import open_dataset
 
     ds = open_dataset(revisits)
@@ -36,3 +38,4 @@ def test_every_row_is_measured_for_both_label_sources(gen, revisits, tiny_model,
     with pytest.raises(SystemExit, match="no traversal t07"):
         gen.traversal(ds, 7)
     assert 201 in gen.training_seeds() and 31 in gen.training_seeds()
+    assert set(gen.training_seeds()) == TRAINING_SEEDS  # the seeds bench/recordings.py and verification.py refuse

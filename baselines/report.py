@@ -1,0 +1,50 @@
+"""What the benchmark scripts under ``bench/`` share when they write their results: the line that says how
+a run was made, the machine, number formatting, and writing the markdown (and its JSON) once.
+
+Standard library only (no numpy at import): ``bench/placedb.py`` and ``bench/runtime.py`` set numpy's
+thread variables before numpy is first imported.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+#: Seeds of the worlds the shipped models and segmenters were trained or calibrated on
+#: (``docs/default-model.md``; ``vpr.baselines.generalisation.training_seeds`` reads them from the recipe):
+#: a benchmark of unseen worlds refuses them.
+TRAINING_SEEDS = frozenset({0, 7, 31, 201, 202, 203, 204})
+
+
+def fmt(v: object) -> str:
+    """A table cell: ``-`` for None, three decimals for a float, else the value as it prints."""
+    return "-" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
+
+
+def machine() -> str:
+    """The machine a run was measured on: architecture, cores and Python."""
+    return f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def run_line(command: str, minutes: float) -> str:
+    """The markdown line a results file starts with: the command, today's date, the architecture and how
+    long the run took."""
+    return f"Command: `{command}`, {time.strftime('%Y-%m-%d')}, {platform.machine()}, {minutes:.1f} min."
+
+
+def head(title: str, command: str, minutes: float) -> list[str]:
+    """A results file's first lines: its title and the ``run_line``."""
+    return [f"# {title}", "", run_line(command, minutes), ""]
+
+
+def publish(text: str, out: Path | None = None, doc: object = None, indent: int = 1) -> None:
+    """Print ``text``; with ``out``, also write it there, and ``doc`` (if given) as JSON beside it
+    (``out`` with the suffix ``.json``)."""
+    if out is not None:
+        out.write_text(text)
+        if doc is not None:
+            out.with_suffix(".json").write_text(json.dumps(doc, indent=indent))
+    print(text)
