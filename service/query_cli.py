@@ -252,15 +252,7 @@ def _dataset(c: Client, args: argparse.Namespace) -> int:
         if viz is not None:
             found = viz.find_frame(whole, best["metadata"]) if best is not None else None
             _draw(viz, args.viz, n, frame.rgb, r, None if found is None else found.rgb)
-        if args.json:
-            result = {k: v for k, v in r.items() if k not in ("v", "ok", "id")}
-            m = frame.meta
-            line = {"frame": m.index, "sequence": m.sequence, "camera": m.camera, "place": m.place, "best": best}
-            if metres is not None:
-                line["entry_distance_m"] = None if np.isnan(metres) else metres
-            print(json.dumps(line | {"reply": result}))
-        else:
-            print(_fmt_frame(frame, r, metres))
+        _print_frame(args.json, frame, r, best, metres)
     by_pose = truth == "pose"
     summary = {
         "queries": len(round_trips),
@@ -272,16 +264,34 @@ def _dataset(c: Client, args: argparse.Namespace) -> int:
         "verified": float(np.mean(verified)) if verified else None,
         "round_trip_ms_median": float(np.median(round_trips)) if round_trips else None,
     }
-    if args.json:
-        print(json.dumps(summary))
-    else:  # the text line names the truth only when it is not the usual place ids, and left-out frames if any
-        shown = {
-            k: v
-            for k, v in summary.items()
-            if not (k in ("truth", "tolerance_m", "tolerance_deg") and not by_pose) and not (k == "left_out" and not v)
-        }
-        print("  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in shown.items()))
+    _print_summary(args.json, summary, by_pose)
     return 0
+
+
+def _print_frame(as_json: bool, frame: Frame, r: dict, best: dict | None, metres: float | None) -> None:
+    """A frame's line: a JSON line with the whole reply, or the text of ``_fmt_frame``."""
+    if not as_json:
+        print(_fmt_frame(frame, r, metres))
+        return
+    result = {k: v for k, v in r.items() if k not in ("v", "ok", "id")}
+    m = frame.meta
+    line = {"frame": m.index, "sequence": m.sequence, "camera": m.camera, "place": m.place, "best": best}
+    if metres is not None:
+        line["entry_distance_m"] = None if np.isnan(metres) else metres
+    print(json.dumps(line | {"reply": result}))
+
+
+def _print_summary(as_json: bool, summary: dict, by_pose: bool) -> None:
+    if as_json:
+        print(json.dumps(summary))
+        return
+    # the text line names the truth only when it is not the usual place ids, and left-out frames if any
+    shown = {
+        k: v
+        for k, v in summary.items()
+        if not (k in ("truth", "tolerance_m", "tolerance_deg") and not by_pose) and not (k == "left_out" and not v)
+    }
+    print("  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in shown.items()))
 
 
 if __name__ == "__main__":

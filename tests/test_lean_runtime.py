@@ -4,19 +4,24 @@ import json
 import subprocess
 import sys
 
-ALLOWED = {"numpy", "cv2", "onnxruntime", "zmq", "tqdm", "vpr"}
+import pytest
+
+# The embedding path: numpy, OpenCV, onnxruntime (and tqdm's progress bars). The service adds ZeroMQ and
+# msgspec, its declared wire protocol (msgspec pulls typing_extensions on Pythons before 3.12).
+ALLOWED = {
+    "vpr.runtime": {"numpy", "cv2", "onnxruntime", "tqdm", "vpr"},
+    "vpr.service": {"numpy", "cv2", "onnxruntime", "tqdm", "vpr", "zmq", "msgspec", "typing_extensions"},
+}
 
 PROBE = r"""
 import importlib, json, pkgutil, sys
 
 before = set(sys.modules)
-import vpr.runtime, vpr.service
-names = []
-for pkg in (vpr.runtime, vpr.service):
-    names.append(pkg.__name__)
-    for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
-        importlib.import_module(m.name)
-        names.append(m.name)
+pkg = importlib.import_module(sys.argv[1])
+names = [pkg.__name__]
+for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
+    importlib.import_module(m.name)
+    names.append(m.name)
 top = {m.split(".")[0] for m in set(sys.modules) - before}
 # cython_runtime: a module object Cython's extension modules (pyzmq's) put in sys.modules, not a package
 third = sorted(t for t in top if t not in sys.stdlib_module_names and not t.startswith("_") and t != "cython_runtime")
@@ -24,12 +29,15 @@ print(json.dumps({"modules": names, "third_party": third, "torch": "torch" in sy
 """
 
 
-def test_runtime_and_service_never_import_torch(without_torch):
-    report = json.loads(without_torch(PROBE, timeout=120))
+@pytest.mark.parametrize(
+    ("package", "sample"), [("vpr.runtime", "vpr.runtime.readers.synthia"), ("vpr.service", "vpr.service.schema")]
+)
+def test_runtime_and_service_never_import_torch(without_torch, package, sample):
+    report = json.loads(without_torch(PROBE, package, timeout=120))
     assert report["torch"] is False
-    assert "vpr.runtime.readers.synthia" in report["modules"]  # the walk really imported the runtime
-    extra = set(report["third_party"]) - ALLOWED
-    assert not extra, f"the lean runtime imports {sorted(extra)}; allowed: {sorted(ALLOWED)}"
+    assert sample in report["modules"]  # the walk really imported the package
+    extra = set(report["third_party"]) - ALLOWED[package]
+    assert not extra, f"{package} imports {sorted(extra)}; allowed: {sorted(ALLOWED[package])}"
 
 
 E2E = r"""

@@ -84,25 +84,26 @@ def _query(encoding: str = "raw", **kw) -> list[bytes]:
     return P.encode_request("query", "q1", **args)
 
 
+def _edit(fields: dict, changes: dict) -> None:
+    """Replace ``fields``' values by ``changes`` (a value of ``...`` deletes the field)."""
+    for key, value in changes.items():
+        if value is ...:
+            fields.pop(key, None)
+        else:
+            fields[key] = value
+
+
 def _with_header(frames: list[bytes], **changes) -> list[bytes]:
     """``frames`` with header fields replaced (a value of ``...`` deletes the field)."""
     header = json.loads(frames[0])
-    for key, value in changes.items():
-        if value is ...:
-            header.pop(key, None)
-        else:
-            header[key] = value
+    _edit(header, changes)
     return [json.dumps(header).encode(), *frames[1:]]
 
 
 def _with_array(frames: list[bytes], index: int, **changes) -> list[bytes]:
+    """``frames`` with fields of descriptor ``index`` replaced (a value of ``...`` deletes the field)."""
     header = json.loads(frames[0])
-    desc = header["arrays"][index]
-    for key, value in changes.items():
-        if value is ...:
-            desc.pop(key, None)
-        else:
-            desc[key] = value
+    _edit(header["arrays"][index], changes)
     return [json.dumps(header).encode(), *frames[1:]]
 
 
@@ -883,58 +884,117 @@ MUTATIONS = (
 )
 
 
+class _Message:
+    """A message being mutated: its binary frames, its header and, once a mutation garbled it, its header text."""
+
+    def __init__(self, frames: list[bytes]) -> None:
+        self.frames = list(frames)
+        self.header = json.loads(frames[0])
+        self.raw_header: bytes | None = None
+
+    def binary_frame(self, draw) -> int | None:
+        """A binary frame's index, or None if there is none."""
+        return draw(st.integers(1, len(self.frames) - 1)) if len(self.frames) > 1 else None
+
+
+def _drop(draw, m: _Message) -> None:
+    i = m.binary_frame(draw)
+    if i is not None:
+        del m.frames[i]
+
+
+def _duplicate(draw, m: _Message) -> None:
+    i = m.binary_frame(draw)
+    if i is not None:
+        m.frames.insert(i, m.frames[i])
+
+
+def _truncate(draw, m: _Message) -> None:
+    i = m.binary_frame(draw)
+    if i is not None:
+        m.frames[i] = m.frames[i][: draw(st.integers(0, max(0, len(m.frames[i]) - 1)))]
+
+
+def _flip(draw, m: _Message) -> None:
+    i = m.binary_frame(draw)
+    if i is None or not m.frames[i]:
+        return
+    blob = bytearray(m.frames[i])
+    for _ in range(draw(st.integers(1, 6))):
+        j = draw(st.integers(0, len(blob) - 1))
+        blob[j] ^= draw(st.integers(1, 255))
+    m.frames[i] = bytes(blob)
+
+
+def _extra(draw, m: _Message) -> None:
+    m.frames.append(draw(st.binary(max_size=64)))
+
+
+def _field(draw, m: _Message) -> None:
+    m.header[draw(st.sampled_from(HEADER_KEYS))] = draw(FIELD_VALUES)
+
+
+def _descriptor(draw, m: _Message) -> None:
+    arrays = m.header.get("arrays")
+    if isinstance(arrays, list) and arrays:
+        d = arrays[draw(st.integers(0, len(arrays) - 1))]
+        if isinstance(d, dict):
+            d[draw(st.sampled_from(["name", "encoding", "dtype", "shape"]))] = draw(FIELD_VALUES)
+
+
+def _delete(draw, m: _Message) -> None:
+    m.header.pop(draw(st.sampled_from(HEADER_KEYS)), None)
+
+
+def _nonfinite(draw, m: _Message) -> None:
+    """NaN/inf become JSON NaN/Infinity tokens, 1e308 * 10 overflows on parsing."""
+    value = draw(st.sampled_from([float("nan"), float("inf"), -float("inf"), 0.0, -1.0, 1e308, 10**400]))
+    m.header["intrinsics"] = [value, 1.0, 1.0, 1.0]
+
+
+def _nan_depth(draw, m: _Message) -> None:
+    depth = np.full((H, W), np.nan, np.float32)
+    depth[draw(st.integers(0, H - 1))] = draw(st.floats(width=32, allow_subnormal=False))
+    m.frames[2:3] = [depth.tobytes()]
+    if isinstance(m.header.get("arrays"), list) and len(m.header["arrays"]) > 1:
+        m.header["arrays"][1] = {"name": "depth", "encoding": "raw", "dtype": "float32", "shape": [H, W]}
+
+
+def _swap(draw, m: _Message) -> None:
+    if len(m.frames) > 2:
+        i, j = m.binary_frame(draw), m.binary_frame(draw)
+        m.frames[i], m.frames[j] = m.frames[j], m.frames[i]
+
+
+def _text(draw, m: _Message) -> None:
+    raw = json.dumps(m.header).encode()
+    cut = draw(st.integers(0, len(raw)))
+    m.raw_header = raw[:cut] + draw(st.binary(max_size=3)) + raw[cut + 1 :]
+
+
+MUTATORS = {
+    "drop": _drop,
+    "duplicate": _duplicate,
+    "truncate": _truncate,
+    "flip": _flip,
+    "extra": _extra,
+    "field": _field,
+    "descriptor": _descriptor,
+    "delete": _delete,
+    "nonfinite": _nonfinite,
+    "nan_depth": _nan_depth,
+    "swap": _swap,
+    "text": _text,
+}
+
+
 @st.composite
 def mutated_messages(draw) -> list[bytes]:
-    frames = list(BASES[draw(st.integers(0, len(BASES) - 1))])
-    header = json.loads(frames[0])
-    raw_header: bytes | None = None
+    m = _Message(BASES[draw(st.integers(0, len(BASES) - 1))])
     for _ in range(draw(st.integers(1, 4))):
-        kind = draw(st.sampled_from(MUTATIONS))
-        n = len(frames)
-        if kind == "drop" and n > 1:
-            del frames[draw(st.integers(1, n - 1))]
-        elif kind == "duplicate" and n > 1:
-            i = draw(st.integers(1, n - 1))
-            frames.insert(i, frames[i])
-        elif kind == "truncate" and n > 1:
-            i = draw(st.integers(1, n - 1))
-            frames[i] = frames[i][: draw(st.integers(0, max(0, len(frames[i]) - 1)))]
-        elif kind == "flip" and n > 1:
-            i = draw(st.integers(1, n - 1))
-            blob = bytearray(frames[i])
-            if blob:
-                for _ in range(draw(st.integers(1, 6))):
-                    j = draw(st.integers(0, len(blob) - 1))
-                    blob[j] ^= draw(st.integers(1, 255))
-            frames[i] = bytes(blob)
-        elif kind == "extra":
-            frames.append(draw(st.binary(max_size=64)))
-        elif kind == "field":
-            header[draw(st.sampled_from(HEADER_KEYS))] = draw(FIELD_VALUES)
-        elif kind == "descriptor" and isinstance(header.get("arrays"), list) and header["arrays"]:
-            d = header["arrays"][draw(st.integers(0, len(header["arrays"]) - 1))]
-            if isinstance(d, dict):
-                d[draw(st.sampled_from(["name", "encoding", "dtype", "shape"]))] = draw(FIELD_VALUES)
-        elif kind == "delete":
-            header.pop(draw(st.sampled_from(HEADER_KEYS)), None)
-        elif kind == "nonfinite":  # NaN/inf become JSON NaN/Infinity tokens, 1e308 * 10 overflows on parsing
-            value = draw(st.sampled_from([float("nan"), float("inf"), -float("inf"), 0.0, -1.0, 1e308, 10**400]))
-            header["intrinsics"] = [value, 1.0, 1.0, 1.0]
-        elif kind == "nan_depth":
-            depth = np.full((H, W), np.nan, np.float32)
-            depth[draw(st.integers(0, H - 1))] = draw(st.floats(width=32, allow_subnormal=False))
-            frames[2:3] = [depth.tobytes()]
-            if isinstance(header.get("arrays"), list) and len(header["arrays"]) > 1:
-                header["arrays"][1] = {"name": "depth", "encoding": "raw", "dtype": "float32", "shape": [H, W]}
-        elif kind == "swap" and n > 2:
-            i, j = draw(st.integers(1, n - 1)), draw(st.integers(1, n - 1))
-            frames[i], frames[j] = frames[j], frames[i]
-        elif kind == "text":
-            raw_header = json.dumps(header).encode()
-            cut = draw(st.integers(0, len(raw_header)))
-            raw_header = raw_header[:cut] + draw(st.binary(max_size=3)) + raw_header[cut + 1 :]
-    head = raw_header if raw_header is not None else json.dumps(header).encode()  # allow_nan: NaN tokens too
-    return [head, *frames[1:]]
+        MUTATORS[draw(st.sampled_from(MUTATIONS))](draw, m)
+    head = m.raw_header if m.raw_header is not None else json.dumps(m.header).encode()  # allow_nan: NaN tokens too
+    return [head, *m.frames[1:]]
 
 
 @fuzz(400)

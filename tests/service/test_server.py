@@ -25,8 +25,10 @@ from vpr.runtime.recognizer import STAGES
 from vpr.runtime.verify import REASONS
 from vpr.service import protocol as P
 from vpr.service import server as server_module
+from vpr.service.broker import Server
 from vpr.service.client import Client, ServiceError
-from vpr.service.server import QUERY_RESULT_FIELDS, ServeConfig, Server, open_service
+from vpr.service.config import ServeConfig
+from vpr.service.handler import QUERY_RESULT_FIELDS, open_service
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"
 

@@ -13,8 +13,10 @@ from hypothesis import strategies as st
 
 from vpr.runtime.readers import open_dataset
 from vpr.service import protocol as P
+from vpr.service.broker import Server
 from vpr.service.client import Client
-from vpr.service.server import ServeConfig, Server, open_service
+from vpr.service.config import ServeConfig
+from vpr.service.handler import open_service
 
 SETTINGS = settings(max_examples=600, deadline=None, suppress_health_check=list(HealthCheck), database=None)
 

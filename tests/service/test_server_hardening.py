@@ -20,8 +20,11 @@ import zmq
 from vpr.runtime.readers import open_dataset
 from vpr.service import protocol as P
 from vpr.service import server as server_module
+from vpr.service.broker import Server
 from vpr.service.client import Client
-from vpr.service.server import ServeConfig, Server, make_keys, open_service
+from vpr.service.config import ServeConfig
+from vpr.service.handler import open_service
+from vpr.service.server import make_keys
 
 from .test_server import _free_port, _spawn, _wait_up
 
