@@ -33,7 +33,6 @@ of this baseline. Seeded: the same frames and config give the same vocabulary.
 from __future__ import annotations
 
 import json
-import zipfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -43,7 +42,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vpr.baselines.base import as_frames, check_training_set, l2_normalise, rgb_of
-from vpr.runtime.files import atomic_path, check_format
+from vpr.runtime.files import atomic_path, check_format, read_npz
 from vpr.runtime.frame import Frame
 
 BOW_FORMAT = "graphvpr-bow"
@@ -454,14 +453,14 @@ class BagOfWords:
     @classmethod
     def load(cls, path: str | Path) -> BagOfWords:
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"bag-of-words file not found: {path}")
+        arrays = read_npz(path, "bag-of-words file", " (BagOfWords.save writes them)")
         try:
-            with np.load(path, allow_pickle=False) as a:
-                meta = json.loads(str(a["meta"]))
-                arrays = {k: a[k] for k in ("centres", "children", "word", "idf")}
-        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+            meta = json.loads(str(arrays["meta"]))
+            missing = {"centres", "children", "word", "idf"} - set(arrays)
+        except (KeyError, ValueError) as exc:
             raise ValueError(f"{path} is not a bag-of-words file from BagOfWords.save: {exc}") from exc
+        if missing:
+            raise ValueError(f"{path} is not a bag-of-words file from BagOfWords.save: no {', '.join(sorted(missing))}")
         check_format(meta, path, BOW_FORMAT, BOW_FORMAT_VERSION, "a bag-of-words file from BagOfWords.save")
         bow = cls(BoWConfig(**meta["config"]))
         bow.tree = VocabularyTree(arrays["centres"], arrays["children"], arrays["word"], int(meta["depth"]))

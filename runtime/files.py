@@ -5,6 +5,9 @@ file next to the destination and renamed over it, so a reader (or a crash) sees 
 never half of one. ``durable=True`` adds the fsyncs that make the rename survive a power cut (the place
 database and the service's journal need that; generated datasets and exported models do not).
 
+``read_npz`` is the one way to read a whole ``.npz`` (no pickles), with errors that name the file and what it
+should have been.
+
 ``check_format`` is the one check of a file's ``format`` and ``format_version`` fields, with an error that
 names the file, what it found and what this code reads.
 """
@@ -12,12 +15,17 @@ names the file, what it found and what this code reads.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import uuid
+import zipfile
+import zlib
 from collections.abc import Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 
 def fsync_dir(folder: Path) -> None:
@@ -84,6 +92,35 @@ def atomic_path(path: str | Path, *, suffix: str = "", durable: bool = False) ->
         raise
     if durable:
         fsync_dir(path.parent)
+
+
+def read_npz(path: str | Path, what: str, hint: str = "") -> dict[str, np.ndarray]:
+    """Every array of the ``.npz`` at ``path`` (``allow_pickle=False``).
+
+    Raises ``FileNotFoundError`` ("{what} not found: path") for a missing file and ``ValueError`` naming the
+    file, its size and ``what`` for one that is not a readable ``.npz`` (truncated, corrupt, a ``.npy``);
+    ``hint`` (a sentence, for example how to rebuild the file) is appended to that message.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    arrays: dict[str, np.ndarray] | None = None
+    try:
+        loaded = np.load(path, allow_pickle=False)
+        if isinstance(loaded, np.lib.npyio.NpzFile):  # else a .npy file: np.load returned one array
+            with loaded:
+                arrays = {key: loaded[key] for key in loaded.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        if isinstance(exc, OSError) and exc.errno == errno.EINVAL:  # a seek outside the file
+            why = "its zip directory (at the end of the file) is damaged: it points outside the file"
+        else:
+            why = str(exc) or type(exc).__name__
+        raise ValueError(
+            f"{path} ({path.stat().st_size} bytes) is not a readable {what}, truncated or corrupt: {why}{hint}"
+        ) from None
+    if arrays is None:
+        raise ValueError(f"{path} is a single .npy array, not a readable {what} (an .npz of named arrays)")
+    return arrays
 
 
 def check_format(

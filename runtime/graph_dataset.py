@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vpr.runtime.classes import class_table_json
-from vpr.runtime.files import atomic_path, check_format
+from vpr.runtime.files import atomic_path, check_format, read_npz
 from vpr.runtime.graph import GraphConfig, SceneGraph, build_graph, feature_names
 from vpr.runtime.readers import Dataset, open_dataset
 from vpr.runtime.readers.base import world_offsets, world_prefix
@@ -202,13 +202,7 @@ class GraphDataset:
     @classmethod
     def load(cls, path: str | Path) -> GraphDataset:
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"graph dataset not found: {path}")
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{path} is not a readable .npz graph dataset: {exc}") from None
+        arrays = read_npz(path, "graph dataset", " (vpr-graphs writes them)")
         version = arrays.get("format_version")
         meta = {"format": str(arrays.get("format", "")), "format_version": None if version is None else int(version)}
         check_format(meta, path, FORMAT_NAME, FORMAT_VERSION)

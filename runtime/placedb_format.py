@@ -20,17 +20,14 @@ same without the ``struct_*`` arrays, still loads):
 
 from __future__ import annotations
 
-import errno
 import json
-import zipfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from vpr.runtime.files import check_format
+from vpr.runtime.files import check_format, read_npz
 from vpr.runtime.verify import Structure
 
 FORMAT_NAME = "graphvpr-places"
@@ -97,25 +94,8 @@ def pack(model_id: str, entries: Entries) -> dict[str, np.ndarray]:
 
 
 def read_arrays(path: Path) -> dict[str, np.ndarray]:
-    """The arrays of the ``.npz`` at ``path``; ValueError for a file that is not a readable ``.npz``."""
-    arrays: dict[str, np.ndarray] | None = None
-    try:
-        loaded = np.load(path, allow_pickle=False)
-        if isinstance(loaded, np.lib.npyio.NpzFile):  # else a .npy file: np.load returned one array
-            with loaded:
-                arrays = {key: loaded[key] for key in loaded.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
-        if isinstance(exc, OSError) and exc.errno == errno.EINVAL:  # a seek outside the file
-            why = "its zip directory (at the end of the file) is damaged: it points outside the file"
-        else:
-            why = str(exc) or type(exc).__name__
-        raise ValueError(
-            f"{path} ({path.stat().st_size} bytes) is not a readable place database, truncated or corrupt: "
-            f"{why}. Restore it from a backup or rebuild it with vpr-db build"
-        ) from None
-    if arrays is None:
-        raise ValueError(f"{path} is a single .npy array, not a {FORMAT_NAME!r} place database (.npz)")
-    return arrays
+    """The arrays of the ``.npz`` at ``path`` (``files.read_npz``); ValueError for a file that is not one."""
+    return read_npz(path, "place database", ". Restore it from a backup or rebuild it with vpr-db build")
 
 
 def check_header(a: dict[str, np.ndarray], path: Path) -> int:

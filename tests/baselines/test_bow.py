@@ -189,5 +189,5 @@ def test_errors_name_what_is_wrong(tmp_path):
     with pytest.raises(FileNotFoundError):
         BagOfWords.load(tmp_path / "missing.npz")
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
-    with pytest.raises(ValueError, match="not a bag-of-words file"):
+    with pytest.raises(ValueError, match=r"bad\.npz \(9 bytes\) is not a readable bag-of-words file"):
         BagOfWords.load(tmp_path / "bad.npz")

@@ -8,7 +8,7 @@ import stat
 import numpy as np
 import pytest
 
-from vpr.runtime.files import atomic_path, check_format
+from vpr.runtime.files import atomic_path, check_format, read_npz
 
 
 @pytest.mark.parametrize("durable", [False, True])
@@ -54,3 +54,19 @@ def test_check_format_names_what_it_found():
         check_format({"format": "f", "format_version": 3}, "x.npz", "f", (1, 2))
     with pytest.raises(ValueError, match="format_version True"):
         check_format({"format": "f", "format_version": True}, "x.npz", "f", 1)
+
+
+def test_read_npz_reads_every_array_and_names_a_bad_file(tmp_path):
+    np.savez(tmp_path / "ok.npz", a=np.arange(3), b=np.array("x"))
+    got = read_npz(tmp_path / "ok.npz", "thing")
+    assert sorted(got) == ["a", "b"] and got["b"] == "x"
+    with pytest.raises(FileNotFoundError, match="thing not found"):
+        read_npz(tmp_path / "missing.npz", "thing")
+    (tmp_path / "cut.npz").write_bytes((tmp_path / "ok.npz").read_bytes()[:100])
+    with pytest.raises(
+        ValueError, match=r"cut\.npz \(100 bytes\) is not a readable thing, truncated or corrupt: .*\. Rebuild"
+    ):
+        read_npz(tmp_path / "cut.npz", "thing", ". Rebuild it")
+    np.save(tmp_path / "one.npy", np.arange(3))
+    with pytest.raises(ValueError, match=r"single \.npy array"):
+        read_npz(tmp_path / "one.npy", "thing")
