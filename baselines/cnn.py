@@ -64,7 +64,7 @@ from vpr.baselines.cnn_training import (
     INPUT_NORMS,
     augment,
     kmeans,
-    normalise,
+    normalise_images,
     place_batches,
     preprocess,
     ranking_loss,
@@ -87,7 +87,7 @@ class CNNConfig:
     epochs: int = 30
     lr: float = 1e-3
     weight_decay: float = 1e-4
-    input_norm: str = "fixed"  # one of INPUT_NORMS (see ``normalise``)
+    input_norm: str = "fixed"  # one of INPUT_NORMS (see ``normalise_images``)
     augment: bool = True
     shift: int = 8  # pixels of random translation (augmentation)
     threads: int = 2  # torch threads while training
@@ -363,7 +363,7 @@ class _CNNDescriptor(DenseCosine):
             net.train()
             losses = []
             for idx in batches:
-                x = normalise(augment(images[idx], c.shift, gen) if c.augment else images[idx], c.input_norm)
+                x = normalise_images(augment(images[idx], c.shift, gen) if c.augment else images[idx], c.input_norm)
                 loss = self._loss(net, x, torch.from_numpy(p[idx]))
                 opt.zero_grad()
                 loss.backward()
@@ -384,7 +384,9 @@ class _CNNDescriptor(DenseCosine):
 
     def _batched(self, fn: Callable[[torch.Tensor], torch.Tensor], images: torch.Tensor) -> torch.Tensor:
         """``fn`` of the normalised images, 64 at a time, concatenated (``images`` must not be empty)."""
-        return torch.cat([fn(normalise(images[s : s + 64], self.config.input_norm)) for s in range(0, len(images), 64)])
+        return torch.cat(
+            [fn(normalise_images(images[s : s + 64], self.config.input_norm)) for s in range(0, len(images), 64)]
+        )
 
     @torch.inference_mode()
     def _describe_images(self, images: torch.Tensor) -> np.ndarray:
@@ -490,7 +492,7 @@ class NetVLADLike(_CNNDescriptor):
         assert isinstance(net, NetVLADModel)
         net.eval()
         pick = torch.randperm(len(images), generator=gen)[: min(len(images), 64)]
-        local = net.local(normalise(images[pick], c.input_norm))  # (n, D, H, W)
+        local = net.local(normalise_images(images[pick], c.input_norm))  # (n, D, H, W)
         x = local.permute(0, 2, 3, 1).reshape(-1, local.shape[1])
         x = x[torch.randperm(len(x), generator=gen)[: c.init_descriptors]]
         centres = kmeans(x, c.clusters, gen)

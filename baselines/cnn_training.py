@@ -34,7 +34,7 @@ def preprocess(
     return torch.from_numpy(out)
 
 
-def normalise(images: torch.Tensor, mode: str = "fixed") -> torch.Tensor:
+def normalise_images(images: torch.Tensor, mode: str = "fixed") -> torch.Tensor:
     """The networks' float input of images (uint8, or float in [0, 1]): ``"image"`` standardises each
     image's channels to zero mean and unit deviation, ``"fixed"`` maps ``v`` to ``(v - 0.45) / 0.25``."""
     x = images.float() / 255.0 if images.dtype == torch.uint8 else images
@@ -48,7 +48,7 @@ def normalise(images: torch.Tensor, mode: str = "fixed") -> torch.Tensor:
 
 def augment(images: torch.Tensor, shift: int, gen: torch.Generator) -> torch.Tensor:
     """Photometric jitter and a random translation of a uint8 batch (module docstring): floats in
-    [0, 1], for ``normalise``."""
+    [0, 1], for ``normalise_images``."""
     x = images.float() / 255.0
     b = len(x)
 

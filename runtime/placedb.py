@@ -53,7 +53,7 @@ from vpr.runtime.placedb_inputs import (
     check_places,
     check_poses,
     check_structures,
-    normalise,
+    unit_rows,
 )
 from vpr.runtime.placedb_search import search
 from vpr.runtime.verify import Structure
@@ -382,7 +382,7 @@ class PlaceDB:
             raise ValueError(f"query_batch takes [Q, {self._dim}] vectors, got shape {q.shape}")
         if q.shape[1] != self._dim:
             raise ValueError(f"query dimension {q.shape[1]} does not match the database dimension {self._dim}")
-        unit = normalise(q, "query embeddings", "query")
+        unit = unit_rows(q, "query embeddings", "query")
         if self._n == 0:
             raise ValueError("the place database is empty")
         return search(self._search_matrix(), unit, min(int(k), self._n))

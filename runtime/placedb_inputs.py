@@ -41,7 +41,7 @@ def as_int_array(x: Any, what: str) -> np.ndarray:
     return a.astype(np.int64, copy=False)
 
 
-def normalise(x: np.ndarray, what: str, item: str) -> np.ndarray:
+def unit_rows(x: np.ndarray, what: str, item: str) -> np.ndarray:
     """The rows of ``x`` [N, D] scaled to unit length (float64); NaN, inf or all-zero rows raise ValueError.
     Rows are divided by their largest magnitude first, so neither tiny nor huge values under- or overflow."""
     bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
@@ -65,7 +65,7 @@ def check_embeddings(embeddings: Any, dim: int) -> tuple[np.ndarray, bool]:
         raise ValueError(f"embeddings must be [N, {dim}] or [{dim}], got shape {emb.shape}")
     if emb.shape[1] != dim:
         raise ValueError(f"embedding dimension {emb.shape[1]} does not match the database dimension {dim}")
-    return normalise(emb, "embeddings", "row"), single
+    return unit_rows(emb, "embeddings", "row"), single
 
 
 def check_places(places: Any, n: int, single: bool) -> np.ndarray:
