@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vpr.export.exporter import write_metadata
+from vpr.export.onnx_file import write_metadata
 from vpr.runtime.confidence import BORDER_FEATURES, FRAME_FEATURES, RIVAL_M, STREAM_FEATURES, ConfidenceModel
 from vpr.runtime.db_cli import open_segmenter
 from vpr.runtime.embedder import Embedder
@@ -39,6 +39,7 @@ from vpr.runtime.placedb import PlaceDB
 from vpr.runtime.readers import Dataset, open_dataset, open_frames
 from vpr.runtime.readers.cli import comma_values
 from vpr.runtime.recognizer import LABEL_SOURCES, Recognizer
+from vpr.runtime.segmenter import Segmenter
 from vpr.runtime.verify import VERIFY_PRESETS, VerifyConfig
 
 PROG = "vpr-calibrate"
@@ -84,55 +85,16 @@ def calibrate(
         raise ValueError("no query frames outside the map: name other --query-* or --map-* values")
     seg = open_segmenter(map_ds, labels, segmenter, class_map)
     cfg = verify or VerifyConfig()
-    db = PlaceDB(embedder.dim, embedder.model_id)
-    # features only (the model's own calibration, of this runtime's features or not, is not read): the fit
-    # below makes the confidence model
-    rec = Recognizer(embedder, db, segmenter=seg, labels=labels, verify=cfg, confidence=None)
-    for frame in tqdm(map_ds, desc="map", unit="frame", disable=not progress):
-        if frame.meta.place >= 0:
-            rec.enroll(frame, frame.meta.place)
-    if not len(db):
-        raise ValueError("none of the map frames has a place label")
-
-    def run(streams: bool) -> list[dict]:
-        rows = []
-        for seq, cam in sets:
-            name = f"{seq}/{cam}"
-            part = queries.select(sequences={seq}, cameras={cam})
-            for frame in tqdm(part, desc=name + (" (stream)" if streams else ""), disable=not progress):
-                if frame.meta.place < 0:
-                    continue
-                r = rec.recognize(frame, stream=name if streams else None)
-                right = r.place == frame.meta.place
-                if r.pose is not None and frame.pose is not None:  # where it says it is, whatever the label
-                    located = bool(np.linalg.norm(r.pose[:3, 3] - frame.pose[:3, 3]) <= RIVAL_M)
-                else:
-                    located = right
-                rows.append({"x": r.stream_features if streams else r.confidence_features, "located": located,
-                             "right": right, "border": r.confidence_features})  # fmt: skip
-        return rows
-
+    rec = enrolled_recognizer(embedder, map_ds, seg, labels, cfg, progress)
     # 1. the location and border factors, from every query on its own
-    rows = run(streams=False)
+    rows = query_rows(rec, queries, sets, streams=False, progress=progress)
     if len(rows) < 10:
         raise ValueError(f"only {len(rows)} labelled query frames: too few to calibrate on")
-    x = np.array([[row["x"][f] for f in FRAME_FEATURES] for row in rows])
-    frame = fit_logistic(x, [row["located"] for row in rows], L2)
-    on_pose = [row for row in rows if row["border"]["margin_sigmas"] is not None and row["located"]]
-    border = None
-    if len({row["right"] for row in on_pose}) == 2:  # some labels right and some wrong: something to fit
-        xb = np.array([[row["border"][f] for f in BORDER_FEATURES] for row in on_pose])
-        border = tuple(float(w) for w in fit_logistic(xb, [row["right"] for row in on_pose], L2))
-    rec.confidence_model = ConfidenceModel(frame=tuple(float(w) for w in frame), border=border, rival_m=RIVAL_M)
+    rec.confidence_model = ConfidenceModel(frame=_fit(rows, FRAME_FEATURES), border=_fit_border(rows), rival_m=RIVAL_M)
     # 2. the stream location factor, from the queries sent as streams with that frame confidence (which the
     # streams' ranking prior and agreement features use)
-    srows = run(streams=True)
-    xs = np.array([[row["x"][f] for f in STREAM_FEATURES] for row in srows])
-    stream = fit_logistic(xs, [row["located"] for row in srows], L2)
-    model_conf = replace(rec.confidence_model, stream=tuple(float(w) for w in stream))
-    y = np.array([row["right"] for row in rows])
-    sy = np.array([row["right"] for row in srows])
-
+    srows = query_rows(rec, queries, sets, streams=True, progress=progress)
+    model_conf = replace(rec.confidence_model, stream=_fit(srows, STREAM_FEATURES))
     meta = dict(embedder.info.raw)
     meta["verification"] = {
         "config": cfg.to_json(),
@@ -142,8 +104,8 @@ def calibrate(
             "map": {"conditions": map_conditions, "cameras": map_cameras, "sequences": map_sequences},
             "queries": [f"{s}/{c}" for s, c in sets],
             "frames": len(rows),
-            "right": int(y.sum()),
-            "right_in_streams": int(sy.sum()),
+            "right": int(sum(row["right"] for row in rows)),
+            "right_in_streams": int(sum(row["right"] for row in srows)),
             "labels": labels,
             "segmenter_id": None if seg is None else seg.info.model_id,
             "date": time.strftime("%Y-%m-%d"),
@@ -151,6 +113,61 @@ def calibrate(
     }
     write_metadata(model, out, meta)
     return out
+
+
+def enrolled_recognizer(
+    embedder: Embedder, map_ds: Dataset, seg: Segmenter | None, labels: str, cfg: VerifyConfig, progress: bool
+) -> Recognizer:
+    """A recognizer with every place-labelled map frame enrolled, scoring no confidence of its own (the
+    fit makes the confidence model; the model's own calibration, of this runtime's features or not, is
+    not read)."""
+    db = PlaceDB(embedder.dim, embedder.model_id)
+    rec = Recognizer(embedder, db, segmenter=seg, labels=labels, verify=cfg, confidence=None)
+    for frame in tqdm(map_ds, desc="map", unit="frame", disable=not progress):
+        if frame.meta.place >= 0:
+            rec.enroll(frame, frame.meta.place)
+    if not len(db):
+        raise ValueError("none of the map frames has a place label")
+    return rec
+
+
+def query_rows(
+    rec: Recognizer, queries: Dataset, sets: list[tuple[str, str]], streams: bool, progress: bool = True
+) -> list[dict]:
+    """Every place-labelled query frame of ``sets`` recognised, each traversal and camera in route order
+    (as one stream with ``streams``): its confidence features and whether it was located and right."""
+    rows = []
+    for seq, cam in sets:
+        name = f"{seq}/{cam}"
+        part = queries.select(sequences={seq}, cameras={cam})
+        for frame in tqdm(part, desc=name + (" (stream)" if streams else ""), disable=not progress):
+            if frame.meta.place < 0:
+                continue
+            r = rec.recognize(frame, stream=name if streams else None)
+            right = r.place == frame.meta.place
+            if r.pose is not None and frame.pose is not None:  # where it says it is, whatever the label
+                located = bool(np.linalg.norm(r.pose[:3, 3] - frame.pose[:3, 3]) <= RIVAL_M)
+            else:
+                located = right
+            x = r.stream_features if streams else r.confidence_features
+            rows.append({"x": x, "located": located, "right": right, "border": r.confidence_features})
+    return rows
+
+
+def _fit(rows: list[dict], features: Sequence[str]) -> tuple[float, ...]:
+    """Logistic weights of ``located`` over the rows' ``features``."""
+    x = np.array([[row["x"][f] for f in features] for row in rows])
+    return tuple(float(w) for w in fit_logistic(x, [row["located"] for row in rows], L2))
+
+
+def _fit_border(rows: list[dict]) -> tuple[float, ...] | None:
+    """Logistic weights of ``right`` over ``BORDER_FEATURES`` of the rows located right with a place margin,
+    or None when those are all right or all wrong (nothing to fit)."""
+    on_pose = [row for row in rows if row["border"]["margin_sigmas"] is not None and row["located"]]
+    if len({row["right"] for row in on_pose}) < 2:
+        return None
+    xb = np.array([[row["border"][f] for f in BORDER_FEATURES] for row in on_pose])
+    return tuple(float(w) for w in fit_logistic(xb, [row["right"] for row in on_pose], L2))
 
 
 def build_parser() -> argparse.ArgumentParser:

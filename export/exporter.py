@@ -8,8 +8,8 @@ The model keeps the checkpoint's fixed ``kmax`` and takes a dynamic batch; its i
 with ``torch.onnx.export(dynamo=True)`` (the current exporter; the TorchScript one is deprecated), opset
 18; the GRU stays a native ONNX ``GRU`` op.
 
-Everything the runtime needs rides in the file's metadata (one JSON document under the key
-``graphvpr``, see ``METADATA_KEY``): kmax, the feature layout (column names, the graph config that
+Everything the runtime needs rides in the file's metadata (one JSON document under the key ``graphvpr``,
+``vpr.runtime.embedder.METADATA_KEY``): kmax, the feature layout (column names, the graph config that
 normalises them), the class table and class -> place map, the embedding size, the model id (a hash of
 the weights), the code version, the match-score calibration and the export's own checks.
 
@@ -18,22 +18,19 @@ At export: ``onnx.checker``, then a parity check of torch against onnxruntime on
 the embeddings differ by more than ``ExportConfig.parity_tolerance``. ``--int8`` quantises the weights
 dynamically (onnxruntime, per tensor) and refuses to write the file if the embedding cosine to fp32
 falls below ``ExportConfig.min_int8_cosine`` on any parity graph.
+
+``vpr-export`` reads the checkpoint (``weights_only=True``) and hands the command line to the exporter
+of its ``format`` (``EXPORTERS``): this module's for a ``vpr-train`` checkpoint, ``vpr.export.segmenter``'s
+for a ``vpr-train-seg`` one (whose older checkpoints name it in ``kind``).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import hashlib
-import io
-import json
-import logging
-import os
 import sys
 import tempfile
 import time
-import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -41,15 +38,32 @@ import numpy as np
 import torch
 from torch import nn
 
-from vpr.runtime import code_version
-from vpr.runtime.embedder import METADATA_KEY, MODEL_FORMAT, MODEL_FORMAT_VERSION, open_session
-from vpr.runtime.metrics import fit_match_calibration
+from vpr.export.onnx_file import (
+    check_output,
+    metadata_head,
+    model_id,
+    quiet,
+    report_cli,
+    torch_export,
+    write_metadata,
+    written,
+)
+from vpr.export.segmenter import main as export_segmenter_main
+from vpr.models.checkpoint import CHECKPOINT_FORMAT, checkpoint_format, load_checkpoint, read_checkpoint
+from vpr.models.data import GraphSplit, PaddedSet
+from vpr.models.train import predict
+from vpr.models.train_seg import CHECKPOINT_KIND as SEGMENTER_CHECKPOINT
+from vpr.runtime.embedder import MODEL_FORMAT, MODEL_FORMAT_VERSION, open_session
+from vpr.runtime.graph_dataset import GraphDataset
+from vpr.runtime.metrics import fit_match_calibration, top_k
 
 INPUT_NAMES = ("features", "mask", "adjacency")
 
 
 @dataclass(frozen=True)
 class ExportConfig:
+    """How ``export_model`` exports and what its checks accept."""
+
     opset: int = 18
     log_probs: bool = False  # also output the class log-probabilities
     int8: bool = False
@@ -60,6 +74,8 @@ class ExportConfig:
 
 @dataclass(frozen=True)
 class ExportReport:
+    """What ``export_model`` wrote and what its checks measured (``vpr-export --json`` prints it)."""
+
     path: Path
     model_id: str
     kmax: int
@@ -78,7 +94,9 @@ class ExportReport:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
 
 
-class _Exported(nn.Module):
+class ExportedNet(nn.Module):
+    """The network as the ONNX file runs it: the embedding, and the log-probabilities with ``log_probs``."""
+
     def __init__(self, net: nn.Module, log_probs: bool) -> None:
         super().__init__()
         self.net, self.log_probs = net, log_probs
@@ -86,17 +104,6 @@ class _Exported(nn.Module):
     def forward(self, features: torch.Tensor, mask: torch.Tensor, adjacency: torch.Tensor):
         embedding, log_probs = self.net(features, mask, adjacency)
         return (embedding, log_probs) if self.log_probs else embedding
-
-
-def model_id(state_dict: dict[str, torch.Tensor]) -> str:
-    """A short hash of the weights (names, dtypes, shapes and values): two exports of one checkpoint
-    share it, any retraining changes it."""
-    h = hashlib.sha256()
-    for name in sorted(state_dict):
-        t = state_dict[name].detach().cpu().contiguous()
-        h.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())
-        h.update(t.numpy().tobytes())
-    return "gvpr-" + h.hexdigest()[:16]
 
 
 def parity_graphs(kmax: int, in_channels: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -117,7 +124,8 @@ def parity_graphs(kmax: int, in_channels: int, seed: int = 0) -> dict[str, np.nd
     return {"features": feats, "mask": mask, "adjacency": adj}
 
 
-def _run_ort(sess, inputs: dict[str, np.ndarray], batch: int = 64) -> np.ndarray:
+def run_embeddings(sess, inputs: dict[str, np.ndarray], batch: int = 64) -> np.ndarray:
+    """The ``embedding`` output of an onnxruntime session on padded ``inputs``, ``batch`` graphs a run."""
     out = []
     for s in range(0, len(inputs["mask"]), batch):
         out.append(sess.run(["embedding"], {k: v[s : s + batch] for k, v in inputs.items()})[0])
@@ -130,30 +138,20 @@ def _run_torch(net: nn.Module, inputs: dict[str, np.ndarray]) -> np.ndarray:
     return net(*t)[0].numpy()
 
 
-def _real_graphs(
+def real_graphs(
     ckpt: dict, graphs: str | Path | list[str | Path], limit: int = 512
-) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+) -> tuple[dict[str, np.ndarray], dict[str, PaddedSet]]:
     """Padded test graphs of the checkpoint's split (parity on real data), and the calibration data:
     validation queries against the training part."""
-    from vpr.models.data import SplitConfig, feature_columns, pad, split
-    from vpr.runtime.graph_dataset import GraphDataset
-
-    gd = GraphDataset.load_many(graphs)
-    parts = split(gd, SplitConfig.from_json(ckpt["split_config"]))
-    columns, _ = feature_columns(gd.config, ckpt["train_config"]["features"])
-    place_to_class = {p: c for c, p in enumerate(ckpt["class_to_place"])}
-    sets = {k: pad(gd, v, ckpt["kmax"], columns, place_to_class) for k, v in parts.items()}
+    sets = GraphSplit.of_checkpoint(GraphDataset.load_many(graphs), ckpt).padded_parts()
     test = sets["test"]
     real = {"features": test.features[:limit], "mask": test.mask[:limit], "adjacency": test.adjacency[:limit]}
     real["adjacency"] = real["adjacency"].astype(np.float32)
     return real, {"val": sets["val"], "train": sets["train"]}
 
 
-def _calibrate(net: nn.Module, sets: dict) -> dict | None:
+def _calibrate(net: nn.Module, sets: dict[str, PaddedSet]) -> dict | None:
     """Platt scaling of the top-1 similarity (None when the validation matches cannot support one)."""
-    from vpr.models.train import predict
-    from vpr.runtime.metrics import top_k
-
     db, _ = predict(net, sets["train"])
     q, _ = predict(net, sets["val"])
     idx, sims = top_k(q, db, 1)
@@ -168,11 +166,7 @@ def _calibrate(net: nn.Module, sets: dict) -> dict | None:
 
 def _metadata(ckpt: dict, mid: str, cfg: ExportConfig, extra: dict) -> dict:
     mc = ckpt["model_config"]
-    return {
-        "format": MODEL_FORMAT,
-        "format_version": MODEL_FORMAT_VERSION,
-        "model_id": mid,
-        "code_version": code_version(),
+    fields = {
         "checkpoint_code_version": ckpt.get("code_version"),
         "kmax": ckpt["kmax"],
         "feature_names": list(ckpt["feature_names"]),
@@ -185,23 +179,8 @@ def _metadata(ckpt: dict, mid: str, cfg: ExportConfig, extra: dict) -> dict:
         "quantization": "int8-dynamic-per-tensor" if cfg.int8 else "fp32",
         "opset": cfg.opset,
         "train_metrics": {k: v for k, v in ckpt.get("metrics", {}).items() if isinstance(v, int | float)},
-    } | extra
-
-
-def write_metadata(src: Path, dst: Path, meta: dict) -> None:
-    """Write the ONNX model ``src`` to ``dst`` (atomically; ``dst`` may be ``src``) with ``meta`` as its
-    graphvpr metadata."""
-    import onnx
-
-    model = onnx.load(str(src))
-    del model.metadata_props[:]
-    for k, v in {METADATA_KEY: json.dumps(meta), "model_id": meta["model_id"]}.items():
-        p = model.metadata_props.add()
-        p.key, p.value = k, v
-    onnx.checker.check_model(model)
-    tmp = dst.with_name(dst.name + ".tmp")
-    onnx.save(model, str(tmp))
-    os.replace(tmp, dst)
+    }
+    return metadata_head(MODEL_FORMAT, MODEL_FORMAT_VERSION, mid) | fields | extra
 
 
 def export_model(
@@ -211,131 +190,89 @@ def export_model(
     graphs: str | Path | list[str | Path] | None = None,
 ) -> ExportReport:
     """Export ``checkpoint`` to ``out`` (written only once every check passed); returns the report."""
-    from vpr.models.evaluate import load_checkpoint
+    import onnx
 
     cfg = cfg or ExportConfig()
     t0 = time.perf_counter()
-    out = Path(out)
-    if out.suffix != ".onnx":
-        raise ValueError(f"the output must be an .onnx file, got {out}")
-    if not out.parent.is_dir():
-        raise FileNotFoundError(f"output folder does not exist: {out.parent}")
+    out = check_output(out)
     net, ckpt = load_checkpoint(checkpoint)
     kmax, in_ch = ckpt["kmax"], net.config.in_channels
     mid = model_id(net.state_dict()) + ("-int8" if cfg.int8 else "")
-    wrapped = _Exported(net, cfg.log_probs).eval()
-    real, cal_sets = _real_graphs(ckpt, graphs) if graphs is not None else (None, None)
+    real, cal_sets = real_graphs(ckpt, graphs) if graphs is not None else (None, None)
     calibration = _calibrate(net, cal_sets) if cal_sets is not None else None
+    checks_on = [parity_graphs(kmax, in_ch, cfg.parity_seed)] + ([real] if real is not None else [])
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".vpr-export-") as tmp_dir:
         raw = Path(tmp_dir) / "raw.onnx"
-        _torch_export(wrapped, raw, kmax, in_ch, cfg)
-        import onnx
-
+        export_onnx(ExportedNet(net, cfg.log_probs).eval(), raw, kmax, in_ch, cfg)
         onnx.checker.check_model(onnx.load(str(raw)))
-        synthetic = parity_graphs(kmax, in_ch, cfg.parity_seed)
-        ref = _run_torch(net, synthetic)
         fp32 = open_session(raw, threads=1)
-        got = _run_ort(fp32, synthetic)
-        parity = float(np.abs(got - ref).max())
-        parity_real = None
-        if real is not None:
-            parity_real = float(np.abs(_run_ort(fp32, real) - _run_torch(net, real)).max())
-        worst = max(parity, parity_real or 0.0)
-        if not worst <= cfg.parity_tolerance:
+        parity = [float(np.abs(run_embeddings(fp32, g) - _run_torch(net, g)).max()) for g in checks_on]
+        if not max(parity) <= cfg.parity_tolerance:
             raise ValueError(
-                f"export parity check failed: torch and onnxruntime embeddings differ by {worst:.2e} "
+                f"export parity check failed: torch and onnxruntime embeddings differ by {max(parity):.2e} "
                 f"(> {cfg.parity_tolerance:.0e}); nothing written"
             )
-        final, cos_min, cos_mean = raw, None, None
+        final, cos = raw, None
         if cfg.int8:
             final = Path(tmp_dir) / "int8.onnx"
-            _quantize(raw, final)
-            q = open_session(final, threads=1)
-            cos = []
-            for inputs in [synthetic] + ([real] if real is not None else []):
-                a, b = _run_ort(q, inputs), _run_ort(fp32, inputs)
-                cos.append(np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)))
-            c = np.concatenate(cos)
-            cos_min, cos_mean = float(c.min()), float(c.mean())
-            if not cos_min >= cfg.min_int8_cosine:
-                raise ValueError(
-                    f"int8 model refused: embedding cosine to fp32 is {cos_min:.4f} on its worst parity graph "
-                    f"(< {cfg.min_int8_cosine}); nothing written. Export without --int8."
-                )
+            quantize(raw, final)
+            cos = _int8_cosines(open_session(final, threads=1), fp32, checks_on, cfg.min_int8_cosine)
         checks = {
-            "parity_max_abs": parity,
-            "parity_real_max_abs": parity_real,
-            "int8_min_cosine": cos_min,
-            "int8_mean_cosine": cos_mean,
+            "parity_max_abs": parity[0],
+            "parity_real_max_abs": parity[1] if real is not None else None,
+            "int8_min_cosine": float(cos.min()) if cos is not None else None,
+            "int8_mean_cosine": float(cos.mean()) if cos is not None else None,
         }
-        meta = _metadata(ckpt, mid, cfg, {"calibration": calibration, "export_checks": checks})
-        write_metadata(final, out, meta)
+        write_metadata(final, out, _metadata(ckpt, mid, cfg, {"calibration": calibration, "export_checks": checks}))
+    facts = written(out, mid, cfg.opset, t0)
     return ExportReport(
-        path=out,
-        model_id=mid,
-        kmax=kmax,
-        embedding_dim=net.config.embedding_dim,
-        opset=cfg.opset,
-        bytes=out.stat().st_size,
-        parity_max_abs=parity,
-        parity_real_max_abs=parity_real,
-        int8=cfg.int8,
-        int8_min_cosine=cos_min,
-        int8_mean_cosine=cos_mean,
-        calibration=calibration,
-        seconds=time.perf_counter() - t0,
+        kmax=kmax, embedding_dim=net.config.embedding_dim, int8=cfg.int8, calibration=calibration, **checks, **facts
     )
 
 
-@contextlib.contextmanager
-def _quiet() -> Iterator[None]:
-    """Silence the exporter's and the quantiser's own chatter (progress lines on stdout, "torchvision is
-    not installed" and pre-processing hints through logging, deprecation warnings): not ours to fix, and
-    vpr-export prints its own report."""
-    previous = logging.root.manager.disable
-    logging.disable(logging.WARNING)
-    try:
-        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-            warnings.simplefilter("ignore")
-            yield
-    finally:
-        logging.disable(previous)
+def _int8_cosines(int8, fp32, inputs: list[dict[str, np.ndarray]], minimum: float) -> np.ndarray:
+    """The cosine of every parity graph's int8 embedding to its fp32 one; ``ValueError`` if one falls
+    below ``minimum``."""
+    cos = []
+    for g in inputs:
+        a, b = run_embeddings(int8, g), run_embeddings(fp32, g)
+        cos.append(np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)))
+    c = np.concatenate(cos)
+    if not c.min() >= minimum:
+        raise ValueError(
+            f"int8 model refused: embedding cosine to fp32 is {c.min():.4f} on its worst parity graph "
+            f"(< {minimum}); nothing written. Export without --int8."
+        )
+    return c
 
 
-def _torch_export(wrapped: nn.Module, path: Path, kmax: int, in_ch: int, cfg: ExportConfig) -> None:
-
-    batch = torch.export.Dim("batch", min=1, max=65536)
+def export_onnx(wrapped: nn.Module, path: Path, kmax: int, in_ch: int, cfg: ExportConfig) -> None:
+    """The wrapped network (``ExportedNet``) to an ONNX file of fixed ``kmax`` and a dynamic batch."""
     example = (torch.zeros(2, kmax, in_ch), torch.zeros(2, kmax), torch.zeros(2, kmax, kmax))
     outputs = ["embedding", "log_probs"] if cfg.log_probs else ["embedding"]
-    with _quiet():
-        torch.onnx.export(
-            wrapped,
-            example,
-            str(path),
-            input_names=list(INPUT_NAMES),
-            output_names=outputs,
-            opset_version=cfg.opset,
-            dynamo=True,
-            dynamic_shapes=({0: batch}, {0: batch}, {0: batch}),
-            external_data=False,
-        )
+    torch_export(wrapped, path, example, (INPUT_NAMES, outputs), cfg.opset, max_batch=65536)
 
 
-def _quantize(src: Path, dst: Path) -> None:
+def quantize(src: Path, dst: Path) -> None:
+    """Dynamic int8 quantisation of the weights, per tensor."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     # per tensor: per_channel=True produced a model onnxruntime would not load (notes/trials.md)
-    with _quiet():
+    with quiet():
         quantize_dynamic(str(src), str(dst), per_channel=False, weight_type=QuantType.QInt8)
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    from vpr.export.segmenter import is_segmenter_checkpoint
-    from vpr.export.segmenter import main as export_segmenter_main
+# bench/score_bounds.py imports these under their former private names; they can go once it uses the public ones.
+_real_graphs, _Exported, _torch_export, _quantize, _run_ort = (
+    real_graphs,
+    ExportedNet,
+    export_onnx,
+    quantize,
+    run_embeddings,
+)
 
-    if any(is_segmenter_checkpoint(a) for a in argv if not a.startswith("-") and Path(a).is_file()):
-        return export_segmenter_main(argv)  # a vpr-train-seg checkpoint: its own exporter and flags
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="vpr-export",
         description="Export a vpr-train checkpoint to ONNX (fixed kmax, dynamic batch) with the metadata the "
@@ -356,21 +293,41 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log-probs", action="store_true", help="also output the class log-probabilities")
     p.add_argument("--opset", type=int, default=ExportConfig.opset, help="ONNX opset (17 or newer)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON line")
+    return p
+
+
+def export_graph_model_main(argv: Sequence[str]) -> int:
+    """``vpr-export`` for a ``vpr-train`` checkpoint."""
+    p = build_parser()
     args = p.parse_args(argv)
     if args.opset < 17:
         p.error(f"--opset must be 17 or newer, got {args.opset}")
     cfg = ExportConfig(opset=args.opset, log_probs=args.log_probs, int8=args.int8)
+    return report_cli("vpr-export", lambda: export_model(args.checkpoint, args.out, cfg, args.graphs), args.json, 22)
+
+
+#: ``vpr-export``'s exporter of each checkpoint format (``checkpoint_format``); each takes the whole
+#: command line, with its own flags.
+EXPORTERS: dict[str, Callable[[Sequence[str]], int]] = {
+    CHECKPOINT_FORMAT: export_graph_model_main,
+    SEGMENTER_CHECKPOINT: export_segmenter_main,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``vpr-export``: read the checkpoint named on the command line and hand the command line to the
+    exporter of its format (``EXPORTERS``)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)  # the graph model's flags include every exporter's
     try:
-        report = export_model(args.checkpoint, args.out, cfg, args.graphs)
+        fmt = checkpoint_format(read_checkpoint(args.checkpoint))
+        if fmt not in EXPORTERS:
+            known = ", ".join(map(repr, EXPORTERS))
+            raise ValueError(f"{args.checkpoint} is a checkpoint of format {fmt!r}; vpr-export knows {known}")
     except (ValueError, FileNotFoundError) as exc:
         print(f"vpr-export: error: {exc}", file=sys.stderr)
         return 2
-    if args.json:
-        print(json.dumps(report.to_json()))
-    else:
-        for k, v in report.to_json().items():
-            print(f"{k:<22} {v}")
-    return 0
+    return EXPORTERS[fmt](argv)
 
 
 if __name__ == "__main__":

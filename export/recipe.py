@@ -1,7 +1,7 @@
 """``vpr-recipe``: rebuild the shipped defaults from nothing: worlds, segmenter, graph model, calibration,
 demo database (``docs/default-model.md``).
 
-    vpr-recipe --work data/recipe --out runtime/data        # about 1.5 h on a 2-core machine
+    vpr-recipe --work data/recipe --out runtime/data
 
 Each step is a function that returns what it wrote and skips its work when that already exists (so an
 interrupted run resumes; ``--force`` redoes everything):
@@ -33,12 +33,20 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
-from vpr.models.train import TrainConfig
-from vpr.models.train_seg import SegTrainConfig
+from vpr.export.calibrate import calibrate
+from vpr.export.exporter import export_model
+from vpr.export.segmenter import export_segmenter
+from vpr.models.train import TrainConfig, train
+from vpr.models.train_seg import SegTrainConfig, train_segmenter
+from vpr.runtime.db_cli import build_db
+from vpr.runtime.graph import GraphConfig
+from vpr.runtime.graph_dataset import build_graph_dataset
 from vpr.sim.config import SimConfig
 from vpr.sim.config import preset as sim_preset
+from vpr.sim.generate import generate_dataset
 
 SEGMENTER, MODEL, DATABASE = "segmenter.onnx", "default.onnx", "places.npz"
 
@@ -61,7 +69,7 @@ class Recipe:
     #: the demo database: this world's ``demo_condition``/``forward`` frames, RGB-D only
     demo_world: SimConfig = field(default_factory=lambda: sim_preset("tiny", seed=1, labels=False))
     demo_condition: str = "day"
-    seg_every: int = 5  # the segmenter holds its frames in memory: every 5th of 25,600 is 2.4 GB
+    seg_every: int = 5  # the segmenter holds its training frames in memory: every 5th frame only
     seg: SegTrainConfig = field(default_factory=lambda: SegTrainConfig(input="rgbd", epochs=5, threads=1))
     #: the shipped segmenter: ``seg``'s fine-tuned on every ``seg_finetune_every``-th frame (None: ``seg``'s)
     seg_finetune: SegTrainConfig | None = field(
@@ -82,10 +90,15 @@ def _done(path: Path, force: bool) -> bool:
     return path.exists() and not force
 
 
+def _unless_done(path: Path, force: bool, make: Callable[[Path], object]) -> Path:
+    """``path``, written by ``make(path)`` unless it exists already (and ``force`` is off)."""
+    if not _done(path, force):
+        make(path)
+    return path
+
+
 def make_worlds(recipe: Recipe, work: Path, force: bool = False, progress: bool = True) -> dict[str, list[Path]]:
     """The training, calibration and demo worlds under ``work/worlds``."""
-    from vpr.sim.generate import generate_dataset
-
     root = work / "worlds"
     out: dict[str, list[Path]] = {"train": [], "calibration": [], "demo": []}
     jobs = [("train", root / f"train{c.seed}", c) for c in recipe.train_worlds]
@@ -102,20 +115,15 @@ def train_default_segmenter(
     recipe: Recipe, worlds: list[Path], work: Path, force: bool = False, progress: bool = True
 ) -> Path:
     """The segmenter, trained on the training worlds and exported: ``work/segmenter.onnx``."""
-    onnx = work / SEGMENTER
-    if _done(onnx, force):
-        return onnx
-    return _train_and_export_segmenter(worlds, work / "seg", recipe.seg, recipe.seg_every, onnx, progress)
+    make = partial(_train_and_export_segmenter, worlds, work / "seg", recipe.seg, recipe.seg_every, progress=progress)
+    return _unless_done(work / SEGMENTER, force, make)
 
 
 def _train_and_export_segmenter(
     worlds: list[Path], run: Path, cfg: SegTrainConfig, every: int, onnx: Path, progress: bool
-) -> Path:
-    from vpr.export.segmenter import export_segmenter
-    from vpr.models.train_seg import train_segmenter
-
+) -> None:
     ckpt = train_segmenter([str(w) for w in worlds], run, cfg, every=every, progress=progress)
-    return export_segmenter(ckpt, onnx).path
+    export_segmenter(ckpt, onnx)
 
 
 def finetune_default_segmenter(
@@ -125,43 +133,35 @@ def finetune_default_segmenter(
     ``work/segmenter-finetuned.onnx`` (None without ``seg_finetune``)."""
     if recipe.seg_finetune is None:
         return None
-    onnx = work / "segmenter-finetuned.onnx"
-    if _done(onnx, force):
-        return onnx
     cfg = replace(recipe.seg_finetune, init=str(work / "seg" / "checkpoint.pt"))
-    return _train_and_export_segmenter(worlds, work / "seg-finetune", cfg, recipe.seg_finetune_every, onnx, progress)
+    every = recipe.seg_finetune_every
+    make = partial(_train_and_export_segmenter, worlds, work / "seg-finetune", cfg, every, progress=progress)
+    return _unless_done(work / "segmenter-finetuned.onnx", force, make)
 
 
 def build_training_graphs(
     recipe: Recipe, worlds: list[Path], segmenter: Path, work: Path, force: bool = False, progress: bool = True
 ) -> list[Path]:
     """One graph file per training world, of the segmenter's labels: ``work/graphs/<world>.npz``."""
-    from vpr.runtime.graph import GraphConfig
-    from vpr.runtime.graph_dataset import build_graph_dataset
-
-    out = []
-    for w in worlds:
-        path = work / "graphs" / f"{w.name}.npz"
-        if not _done(path, force):
-            cfg = GraphConfig(features=recipe.features)
-            build_graph_dataset(w, path, cfg, workers=recipe.workers, segmenter=segmenter, progress=progress)
-        out.append(path)
-    return out
+    cfg = GraphConfig(features=recipe.features)
+    options = {"config": cfg, "workers": recipe.workers, "segmenter": segmenter, "progress": progress}
+    return [
+        _unless_done(work / "graphs" / f"{w.name}.npz", force, partial(build_graph_dataset, w, **options))
+        for w in worlds
+    ]
 
 
 def train_default_model(
     recipe: Recipe, graphs: list[Path], work: Path, force: bool = False, progress: bool = True
 ) -> Path:
     """The graph model, trained on every training world and exported: ``work/default.onnx``."""
-    from vpr.export.exporter import export_model
-    from vpr.models.train import train
 
-    onnx = work / MODEL
-    if _done(onnx, force):
-        return onnx
-    cfg = replace(recipe.train, features=recipe.features)
-    ckpt = train([str(g) for g in graphs], work / "model", cfg, progress=progress)
-    return export_model(ckpt, onnx, graphs=[str(g) for g in graphs]).path
+    def make(onnx: Path) -> None:
+        files = [str(g) for g in graphs]
+        ckpt = train(files, work / "model", replace(recipe.train, features=recipe.features), progress=progress)
+        export_model(ckpt, onnx, graphs=files)
+
+    return _unless_done(work / MODEL, force, make)
 
 
 def calibrate_default(
@@ -169,41 +169,17 @@ def calibrate_default(
 ) -> Path:
     """The model with its verified-match confidence fitted on the calibration world (RGB-D only):
     ``work/default-calibrated.onnx``."""
-    from vpr.export.calibrate import calibrate
-
-    out = work / "default-calibrated.onnx"
-    if _done(out, force):
-        return out
-    return calibrate(
-        model,
-        world,
-        out=out,
-        map_conditions=(recipe.calibration_map,),
-        labels="segmenter",
-        segmenter=segmenter,
-        progress=progress,
-    )
+    options = {"map_conditions": (recipe.calibration_map,), "labels": "segmenter", "segmenter": segmenter}
+    make = partial(calibrate, model, world, progress=progress, **options)
+    return _unless_done(work / "default-calibrated.onnx", force, make)
 
 
 def build_demo_db(
     recipe: Recipe, model: Path, segmenter: Path, world: Path, work: Path, force: bool = False, progress: bool = True
 ) -> Path:
     """The demo database: the demo world's ``day``/``forward`` frames, RGB-D only: ``work/places.npz``."""
-    from vpr.runtime.db_cli import build_db
-
-    out = work / DATABASE
-    if _done(out, force):
-        return out
-    return build_db(
-        world,
-        out,
-        model=model,
-        conditions=[recipe.demo_condition],
-        cameras=["forward"],
-        segmenter=segmenter,
-        force=True,
-        progress=progress,
-    )
+    options = {"conditions": [recipe.demo_condition], "cameras": ["forward"], "segmenter": segmenter, "force": True}
+    return _unless_done(work / DATABASE, force, partial(build_db, world, model=model, progress=progress, **options))
 
 
 def rebuild_defaults(

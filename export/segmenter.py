@@ -3,11 +3,11 @@ without label images.
 
     python -m vpr.export.segmenter runs/seg/checkpoint.pt --out segmenter.onnx [--json]
 
-(``vpr-export`` hands a checkpoint whose ``kind`` is ``"segmenter"`` to ``main`` here.) The model takes
-``image [B, C, H, W]`` float32, the frame as ``vpr.models.train_seg.network_input`` prepares it, with a
-dynamic batch and the checkpoint's fixed ``H`` and ``W``, and gives ``logits [B, K, H, W]`` float32;
-channel ``k`` scores our class id ``classes[k]``. Exported with ``torch.onnx.export(dynamo=True)``,
-opset 18.
+(``vpr-export`` hands a checkpoint whose ``format``, or ``kind`` in older ones, is ``"segmenter"`` to
+``main`` here.) The model takes ``image [B, C, H, W]`` float32, the frame as
+``vpr.models.train_seg.network_input`` prepares it, with a dynamic batch and the checkpoint's fixed ``H``
+and ``W``, and gives ``logits [B, K, H, W]`` float32; channel ``k`` scores our class id ``classes[k]``.
+Exported with ``torch.onnx.export(dynamo=True)``, opset 18.
 
 The file's metadata holds one JSON document under the key ``graphvpr`` (``METADATA_KEY``, as for the
 embedder) with ``format == "graphvpr-segmenter"``: the model id (a hash of the weights), the code
@@ -23,8 +23,6 @@ pixels whose arg-max class agrees is reported.
 from __future__ import annotations
 
 import argparse
-import json
-import pickle
 import sys
 import tempfile
 import time
@@ -37,10 +35,18 @@ import cv2
 import numpy as np
 import torch
 
-from vpr.export.exporter import _quiet, model_id, write_metadata
+from vpr.export.onnx_file import (
+    check_output,
+    metadata_head,
+    model_id,
+    report_cli,
+    torch_export,
+    write_metadata,
+    written,
+)
+from vpr.models.checkpoint import checkpoint_format, read_checkpoint
 from vpr.models.segnet import SegNet
 from vpr.models.train_seg import CHECKPOINT_KIND, load_segmenter, network_input
-from vpr.runtime import code_version
 from vpr.runtime.embedder import open_session
 from vpr.runtime.segmenter import SEGMENTER_FORMAT, SEGMENTER_FORMAT_VERSION
 
@@ -50,6 +56,8 @@ OUTPUT_NAME = "logits"
 
 @dataclass(frozen=True)
 class SegExportConfig:
+    """How ``export_segmenter`` exports and what its parity check accepts."""
+
     opset: int = 18
     parity_tolerance: float = 1e-3  # max |torch - onnxruntime| over the logits
     parity_frames: int = 3  # seeded random frames, run as one batch
@@ -58,6 +66,8 @@ class SegExportConfig:
 
 @dataclass(frozen=True)
 class SegExportReport:
+    """What ``export_segmenter`` wrote and what its checks measured (``vpr-export --json`` prints it)."""
+
     path: Path
     model_id: str
     channels: tuple[str, ...]
@@ -78,17 +88,13 @@ class SegExportReport:
 
 
 def is_segmenter_checkpoint(path: str | Path) -> bool:
-    """Whether ``path`` is a ``vpr-train-seg`` checkpoint (a dict with ``kind == "segmenter"``, readable
-    with ``weights_only=True``): how ``vpr-export`` tells it from a graph-model checkpoint. ``False``
-    for a file torch cannot read that way; ``FileNotFoundError`` for a missing one."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
+    """Whether ``path`` is a ``vpr-train-seg`` checkpoint (a dict whose ``format``, or in older files
+    ``kind``, is ``"segmenter"``, readable with ``weights_only=True``). ``False`` for a file torch cannot
+    read that way; ``FileNotFoundError`` for a missing one."""
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError):
+        return checkpoint_format(read_checkpoint(path)) == CHECKPOINT_KIND
+    except ValueError:
         return False
-    return isinstance(ckpt, dict) and ckpt.get("kind") == CHECKPOINT_KIND
 
 
 def segmenter_id(state_dict: Mapping[str, torch.Tensor]) -> str:
@@ -116,29 +122,13 @@ def parity_frames(norm: Mapping[str, Any], count: int, seed: int = 0) -> np.ndar
 
 
 def _torch_export(net: SegNet, path: Path, channels: int, height: int, width: int, opset: int) -> None:
-    batch = torch.export.Dim("batch", min=1, max=1024)
     example = (torch.zeros(2, channels, height, width),)
-    with _quiet():
-        torch.onnx.export(
-            net,
-            example,
-            str(path),
-            input_names=[INPUT_NAME],
-            output_names=[OUTPUT_NAME],
-            opset_version=opset,
-            dynamo=True,
-            dynamic_shapes=({0: batch},),
-            external_data=False,
-        )
+    torch_export(net, path, example, ([INPUT_NAME], [OUTPUT_NAME]), opset, max_batch=1024)
 
 
 def _metadata(ckpt: Mapping[str, Any], mid: str, checks: dict[str, float]) -> dict[str, Any]:
     norm = ckpt["input"]
-    return {
-        "format": SEGMENTER_FORMAT,
-        "format_version": SEGMENTER_FORMAT_VERSION,
-        "model_id": mid,
-        "code_version": code_version(),
+    return metadata_head(SEGMENTER_FORMAT, SEGMENTER_FORMAT_VERSION, mid) | {
         "input": {
             "name": INPUT_NAME,
             "layout": "NCHW",
@@ -167,11 +157,7 @@ def export_segmenter(
     checkpoint or output folder."""
     cfg = config
     t0 = time.perf_counter()
-    out = Path(out)
-    if out.suffix != ".onnx":
-        raise ValueError(f"the output must be an .onnx file, got {out}")
-    if not out.parent.is_dir():
-        raise FileNotFoundError(f"output folder does not exist: {out.parent}")
+    out = check_output(out)
     if cfg.opset < 18:
         raise ValueError(f"opset must be 18 or newer, got {cfg.opset}")
     net, ckpt = load_segmenter(checkpoint)
@@ -206,19 +192,8 @@ def export_segmenter(
             )
         checks = {"parity_max_abs": parity, "label_agreement": agreement}
         write_metadata(raw, out, _metadata(ckpt, mid, checks))
-    return SegExportReport(
-        path=out,
-        model_id=mid,
-        channels=channels,
-        height=h,
-        width=w,
-        num_classes=net.config.num_classes,
-        opset=cfg.opset,
-        bytes=out.stat().st_size,
-        parity_max_abs=parity,
-        label_agreement=agreement,
-        seconds=time.perf_counter() - t0,
-    )
+    facts = written(out, mid, cfg.opset, t0)
+    return SegExportReport(channels=channels, height=h, width=w, num_classes=net.config.num_classes, **checks, **facts)
 
 
 def build_parser(prog: str = "vpr-export") -> argparse.ArgumentParser:
@@ -240,17 +215,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "vpr-export") -> int:
     args = p.parse_args(sys.argv[1:] if argv is None else list(argv))
     if args.opset < 18:
         p.error(f"--opset must be 18 or newer, got {args.opset}")
-    try:
-        report = export_segmenter(args.checkpoint, args.out, SegExportConfig(opset=args.opset))
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
-    if args.json:
-        print(json.dumps(report.to_json()))
-    else:
-        for k, v in report.to_json().items():
-            print(f"{k:<16} {v}")
-    return 0
+    config = SegExportConfig(opset=args.opset)
+    return report_cli(prog, lambda: export_segmenter(args.checkpoint, args.out, config), args.json, 16)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vpr.runtime.graph import GraphConfig, feature_names
+from vpr.runtime.graph import GraphConfig, feature_names, pad_batch
 from vpr.runtime.graph_dataset import GraphDataset
 
 SETTINGS = ("mixed", "cross-view", "cross-condition", "open-set")
@@ -64,26 +64,25 @@ def pad(
     place_to_class: dict[int, int],
     shuffle: np.random.Generator | None = None,
 ) -> PaddedSet:
-    """Padded inputs of the graphs ``indices``; ``shuffle`` lists each graph's real nodes in a random
+    """Padded inputs of the graphs ``indices``, by the runtime's own padding (``pad_batch``: the tensors
+    the exported model gets for the same graphs); ``shuffle`` lists each graph's real nodes in a random
     order instead of the documented one (to measure order sensitivity)."""
-    g = len(indices)
-    f = len(columns)
-    feats = np.zeros((g, kmax, f), np.float32)
-    mask = np.zeros((g, kmax), np.float32)
-    adj = np.zeros((g, kmax, kmax), np.uint8)
-    for row, i in enumerate(indices):
-        sg = gd[int(i)].truncate(kmax)
-        n = sg.num_nodes
-        perm = shuffle.permutation(n) if shuffle is not None else np.arange(n)
-        inv = np.argsort(perm)  # node perm[k] goes to row k
-        feats[row, :n] = sg.features[perm][:, columns]
-        mask[row, :n] = 1.0
-        e = inv[sg.edges] if len(sg.edges) else sg.edges
-        adj[row, e[:, 0], e[:, 1]] = 1
-        adj[row, e[:, 1], e[:, 0]] = 1
+    inputs = pad_batch([gd[int(i)] for i in indices], kmax, columns, adjacency_dtype=np.uint8)
+    if shuffle is not None:
+        shuffle_nodes(inputs, shuffle)
     places = gd.place[indices].astype(np.int64)
     target = np.array([place_to_class.get(int(p), -1) for p in places], dtype=np.int64)
-    return PaddedSet(feats, mask, adj, target, places, np.asarray(indices))
+    return PaddedSet(inputs["features"], inputs["mask"], inputs["adjacency"], target, places, np.asarray(indices))
+
+
+def shuffle_nodes(inputs: dict[str, np.ndarray], rng: np.random.Generator) -> None:
+    """List the real nodes of every padded graph of ``inputs`` in a random order, in place (the graphs
+    stay the same; only the documented node order is lost)."""
+    feats, adj = inputs["features"], inputs["adjacency"]
+    for row, n in enumerate(inputs["mask"].sum(axis=1).astype(int)):
+        perm = rng.permutation(n)  # node perm[k] goes to row k
+        feats[row, :n] = feats[row, perm]
+        adj[row, :n, :n] = adj[row][np.ix_(perm, perm)]
 
 
 @dataclass(frozen=True)
@@ -149,6 +148,53 @@ def split(gd: GraphDataset, cfg: SplitConfig) -> dict[str, np.ndarray]:
         if len(idx) == 0:
             raise ValueError(f"the {name} split of {gd.path} is empty for setting {cfg.setting!r}")
     return out
+
+
+@dataclass(frozen=True)
+class GraphSplit:
+    """A graph dataset cut into parts (``split``), with the model's feature columns, ``kmax`` and classes:
+    how training, evaluation and export make their padded sets."""
+
+    gd: GraphDataset
+    setting: str
+    parts: dict[str, np.ndarray]  # graph indices of "train", "val", "test"
+    columns: list[int]  # the model's feature columns among the file's (``feature_columns``)
+    names: list[str]  # their names
+    kmax: int
+    class_to_place: list[int]  # class index -> place id
+
+    @classmethod
+    def of(
+        cls, gd: GraphDataset, cfg: SplitConfig, features: str, kmax: int, class_to_place: list[int] | None = None
+    ) -> GraphSplit:
+        """``gd`` split by ``cfg`` for a model of ``features`` and ``kmax``; ``class_to_place`` defaults to
+        the training part's places, sorted (a new model's classes)."""
+        parts = split(gd, cfg)
+        columns, names = feature_columns(gd.config, features)
+        if class_to_place is None:
+            class_to_place = sorted({int(p) for p in gd.place[parts["train"]]})
+        return cls(gd, cfg.setting, parts, columns, names, kmax, list(class_to_place))
+
+    @classmethod
+    def of_checkpoint(cls, gd: GraphDataset, ckpt: dict, cfg: SplitConfig | None = None) -> GraphSplit:
+        """``gd`` split as the checkpoint ``ckpt`` was trained (or by ``cfg``), for its model."""
+        cfg = cfg or SplitConfig.from_json(ckpt["split_config"])
+        return cls.of(gd, cfg, ckpt["train_config"]["features"], ckpt["kmax"], ckpt["class_to_place"])
+
+    def pad(self, indices: np.ndarray, shuffle: np.random.Generator | None = None) -> PaddedSet:
+        """The padded set of the graphs ``indices`` (``pad``)."""
+        place_to_class = {p: c for c, p in enumerate(self.class_to_place)}
+        return pad(self.gd, indices, self.kmax, self.columns, place_to_class, shuffle)
+
+    def padded_parts(self) -> dict[str, PaddedSet]:
+        return {k: self.pad(v) for k, v in self.parts.items()}
+
+    def retrieval_parts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Database and query graphs: the training part against the test part, or, in the open-set
+        setting, the held-out places' reference drive against their other drives."""
+        if self.setting == "open-set":
+            return open_set_database(self.gd, self.parts["test"])
+        return self.parts["train"], self.parts["test"]
 
 
 def _check(values: np.ndarray, wanted: tuple[str, ...], what: str) -> None:

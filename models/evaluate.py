@@ -19,23 +19,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vpr.models.data import SETTINGS, SplitConfig, feature_columns, pad, split
-from vpr.models.net import GraphVPRNet, ModelConfig
-from vpr.models.train import EMBEDDINGS, predict, retrieval_parts
+from vpr.models.checkpoint import load_checkpoint
+from vpr.models.data import SETTINGS, GraphSplit, PaddedSet, SplitConfig
+from vpr.models.net import GraphVPRNet
+from vpr.models.train import EMBEDDINGS, batches, predict
 from vpr.runtime.graph_dataset import GraphDataset
 from vpr.runtime.metrics import PRCurve, evaluate_retrieval
-
-
-def load_checkpoint(path: str | Path) -> tuple[GraphVPRNet, dict]:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != "graphvpr-checkpoint":
-        raise ValueError(f"{path} is not a graphvpr checkpoint (vpr-train writes them)")
-    net = GraphVPRNet(ModelConfig(**ckpt["model_config"]))
-    net.load_state_dict(ckpt["state_dict"])
-    return net.eval(), ckpt
+from vpr.runtime.readers.cli import comma_values
 
 
 def evaluate_checkpoint(
@@ -49,15 +39,9 @@ def evaluate_checkpoint(
     random order, to measure how much the model depends on node order; ``embedding`` (one of
     ``EMBEDDINGS``) picks what retrieval compares."""
     net, ckpt = load_checkpoint(checkpoint)
-    gd = GraphDataset.load(graphs)
-    split_cfg = split_cfg or SplitConfig.from_json(ckpt["split_config"])
-    parts = split(gd, split_cfg)
-    columns, _ = feature_columns(gd.config, ckpt["train_config"]["features"])
-    place_to_class = {p: c for c, p in enumerate(ckpt["class_to_place"])}
+    data = GraphSplit.of_checkpoint(GraphDataset.load(graphs), ckpt, split_cfg)
     shuffle = np.random.default_rng(shuffle_nodes) if shuffle_nodes is not None else None
-    db_idx, q_idx = retrieval_parts(gd, parts, split_cfg.setting)
-    db = pad(gd, db_idx, ckpt["kmax"], columns, place_to_class, shuffle)
-    q = pad(gd, q_idx, ckpt["kmax"], columns, place_to_class, shuffle)
+    db, q = (data.pad(idx, shuffle) for idx in data.retrieval_parts())
     db_emb, _ = predict(net, db, embedding=embedding)
     q_emb, q_logp = predict(net, q, embedding=embedding)
     known = q.target >= 0
@@ -66,7 +50,7 @@ def evaluate_checkpoint(
         "accuracy": acc,
         "queries": len(q),
         "database": len(db),
-        "setting": split_cfg.setting,
+        "setting": data.setting,
         "node_order": "shuffled" if shuffle is not None else "documented",
         "embedding": embedding,
     }
@@ -77,15 +61,12 @@ def evaluate_checkpoint(
 
 
 @torch.no_grad()
-def gsap_score_stats(net: GraphVPRNet, data, batch_size: int = 256) -> dict[str, float]:
+def gsap_score_stats(net: GraphVPRNet, data: PaddedSet, batch_size: int = 256) -> dict[str, float]:
     """How large the GSAP node scores s_i get over a set's real nodes (max and 99th percentile, all
     three units): unbounded scores blow up GRU inputs and hurt int8 quantisation."""
     net.eval()
     scores = []
-    for s in range(0, len(data), batch_size):
-        x = torch.from_numpy(data.features[s : s + batch_size])
-        m = torch.from_numpy(data.mask[s : s + batch_size])
-        a = torch.from_numpy(data.adjacency[s : s + batch_size].astype(np.float32))
+    for x, m, a, _ in batches(data, batch_size):
         for state, pool in zip(net.node_states(x, m, a), net.pools, strict=True):
             scores.append(pool.node_scores(state, a)[m > 0].numpy())
     v = np.concatenate(scores) if scores else np.zeros(1)
@@ -114,7 +95,7 @@ def plot_pr(curves: dict[str, PRCurve], path: Path, title: str = "") -> Path:
     return path
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="vpr-eval",
         description="Evaluate a checkpoint on a graph dataset: accuracy, "
@@ -124,8 +105,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("graphs", type=Path, help="graph dataset (.npz) from vpr-graphs")
     p.add_argument("--out", type=Path, help="folder for pr_curve.png and eval.json (default: next to the checkpoint)")
     p.add_argument("--setting", choices=SETTINGS, help="override the checkpoint's split setting")
-    p.add_argument("--test-conditions", help="override: comma-separated query conditions (cross-condition)")
-    p.add_argument("--test-cameras", help="override: comma-separated query cameras (cross-view)")
+    for flag, what in (
+        ("--test-conditions", "query conditions (cross-condition)"),
+        ("--test-cameras", "query cameras (cross-view)"),
+    ):
+        p.add_argument(flag, action="append", metavar="A,B", help=f"override: comma-separated {what}")
     p.add_argument(
         "--shuffle-nodes",
         type=int,
@@ -134,22 +118,28 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--embedding", choices=EMBEDDINGS, default="compact", help="compact 256-d head, or the paper's x_gd")
     p.add_argument("--json", action="store_true", help="print one JSON line instead of a table")
+    return p
+
+
+def split_override(args: argparse.Namespace) -> SplitConfig | None:
+    """The checkpoint's split with ``--setting``, ``--test-conditions`` and ``--test-cameras`` applied, or
+    None when none is given."""
+    changes: dict[str, object] = {"setting": args.setting} if args.setting else {}
+    for name in ("test_conditions", "test_cameras"):
+        if values := comma_values(getattr(args, name)):
+            changes[name] = tuple(values)
+    if not changes:
+        return None
+    _, ckpt = load_checkpoint(args.checkpoint)
+    return replace(SplitConfig.from_json(ckpt["split_config"]), **changes)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        split_cfg = None
-        if args.setting or args.test_conditions or args.test_cameras:
-            _, ckpt = load_checkpoint(args.checkpoint)
-            base = SplitConfig.from_json(ckpt["split_config"])
-            changes: dict[str, object] = {}
-            if args.setting:
-                changes["setting"] = args.setting
-            if args.test_conditions:
-                changes["test_conditions"] = tuple(args.test_conditions.split(","))
-            if args.test_cameras:
-                changes["test_cameras"] = tuple(args.test_cameras.split(","))
-            split_cfg = replace(base, **changes)
         metrics, curve = evaluate_checkpoint(
-            args.checkpoint, args.graphs, split_cfg, args.shuffle_nodes, args.embedding
+            args.checkpoint, args.graphs, split_override(args), args.shuffle_nodes, args.embedding
         )
     except (ValueError, FileNotFoundError) as exc:
         p.error(str(exc))

@@ -29,6 +29,8 @@ from vpr.models.pooling import POOLINGS, AddPool, MaxPool, MeanPool, Set2SetPool
 
 @dataclass(frozen=True)
 class ModelConfig:
+    """The network's sizes and pooling (stored in checkpoints and in the ONNX metadata)."""
+
     in_channels: int
     num_classes: int
     kmax: int = 100
@@ -41,12 +43,13 @@ class ModelConfig:
     dropout: float = 0.2
 
     def __post_init__(self) -> None:
-        if self.pooling not in POOLINGS:
-            raise ValueError(f"unknown pooling {self.pooling!r}; valid: {', '.join(POOLINGS)}")
-        if self.gsap_order not in ORDERS:
-            raise ValueError(f"unknown GSAP order {self.gsap_order!r}; valid: {', '.join(ORDERS)}")
-        if self.gsap_scores not in SCORES:
-            raise ValueError(f"unknown GSAP scores {self.gsap_scores!r}; valid: {', '.join(SCORES)}")
+        for what, value, valid in (
+            ("pooling", self.pooling, POOLINGS),
+            ("GSAP order", self.gsap_order, ORDERS),
+            ("GSAP scores", self.gsap_scores, SCORES),
+        ):
+            if value not in valid:
+                raise ValueError(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
         if self.in_channels < 1 or self.num_classes < 1 or self.kmax < 1:
             raise ValueError("in_channels, num_classes and kmax must be positive")
 

@@ -16,7 +16,8 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,9 @@ import torch
 from torch.nn import functional as F
 from tqdm import tqdm
 
-from vpr.models.data import SETTINGS, PaddedSet, SplitConfig, feature_columns, open_set_database, pad, split
+from vpr.models.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, read_checkpoint, save_checkpoint
+from vpr.models.config_cli import add_options, config_from_options, option
+from vpr.models.data import SETTINGS, GraphSplit, PaddedSet, SplitConfig
 from vpr.models.gsap import ORDERS, SCORES
 from vpr.models.net import GraphVPRNet, ModelConfig
 from vpr.models.pooling import POOLINGS
@@ -34,6 +37,7 @@ from vpr.runtime.classes import class_table_json
 from vpr.runtime.graph import FEATURE_SETS
 from vpr.runtime.graph_dataset import GraphDataset
 from vpr.runtime.metrics import recall_at_k
+from vpr.runtime.readers.cli import comma_values
 
 #: The paper's Table 2 search ranges.
 TABLE2 = {
@@ -46,37 +50,71 @@ TABLE2 = {
 
 @dataclass(frozen=True)
 class TrainConfig:
-    pooling: str = "gsap"
-    features: str = "full"
-    gsap_order: str = "score"
-    gsap_scores: str = "bounded"
-    seed: int = 0
-    lr: float = 1e-3
-    hidden: int = 128
-    weight_decay: float = 1e-4
-    kmax: int = 100
+    """How ``vpr-train`` trains: the model, the optimiser, early stopping and the augmentation."""
+
+    pooling: str = field(default="gsap", metadata=option(help="global pooling of each unit", choices=POOLINGS))
+    features: str = field(
+        default="full", metadata=option(help="node features (paper section 4.4)", choices=FEATURE_SETS)
+    )
+    gsap_order: str = field(
+        default="score",
+        metadata=option(help="score: sort nodes by score (order-invariant); paper: as listed", choices=ORDERS),
+    )
+    gsap_scores: str = field(
+        default="bounded", metadata=option(help="bounded s/(1+s), or the paper's raw", choices=SCORES)
+    )
+    seed: int = field(default=0, metadata=option(help="seed of the split, the weights and the batches"))
+    lr: float = field(default=1e-3, metadata=option(help=f"learning rate (Table 2: {TABLE2['lr']})"))
+    hidden: int = field(default=128, metadata=option(help=f"hidden size (Table 2: {TABLE2['hidden']})"))
+    weight_decay: float = field(default=1e-4, metadata=option(help=f"Table 2: {TABLE2['weight_decay']}"))
+    kmax: int = field(default=100, metadata=option(help="nodes kept per graph (Table 2: 50-100)"))
     gru_size: int = 32
     embedding_dim: int = 256
-    batch_size: int = 32
-    epochs: int = 100
-    patience: int = 15
-    metric_weight: float = 1.0  # weight of the normalised-softmax term on the embedding
+    batch_size: int = field(default=32, metadata=option(help="graphs per batch"))
+    epochs: int = field(default=100, metadata=option(help="at most this many epochs"))
+    patience: int = field(default=15, metadata=option(help="stop after this many epochs without a better val"))
+    #: weight of the normalised-softmax term on the embedding
+    metric_weight: float = field(
+        default=1.0, metadata=option(help="weight of the embedding's metric loss (0: NLL only)")
+    )
     metric_scale: float = 16.0
     # Augmentation of training batches (off by default: the paper trains without):
-    node_drop: float = 0.0  # chance that each real node leaves the graph, with its edges (missed blobs)
-    scale_jitter: float = 0.0  # deviation of a log-normal factor on each node's metric columns (depth noise)
-    turn_deg: float = 0.0  # each graph seen from a camera turned by U(-turn_deg, turn_deg) (models/turn.py)
-    turn_fov_deg: float = 90.0  # horizontal field of view of the training camera, for turn_deg (vpr-sim: 90)
+    #: chance that each real node leaves the graph, with its edges (missed blobs)
+    node_drop: float = field(
+        default=0.0, metadata=option(help="augmentation: chance that each node leaves a training graph")
+    )
+    #: deviation of a log-normal factor on each node's metric columns (depth noise)
+    scale_jitter: float = field(
+        default=0.0,
+        metadata=option(
+            help="augmentation: deviation of a log-normal factor on each node's metric features (depth noise)"
+        ),
+    )
+    #: each graph seen from a camera turned by U(-turn_deg, turn_deg) (models/turn.py)
+    turn_deg: float = field(
+        default=0.0,
+        metadata=option(help="augmentation: each training graph seen from a camera turned by up to this many degrees"),
+    )
+    #: horizontal field of view of the training camera, for turn_deg (vpr-sim: 90)
+    turn_fov_deg: float = field(
+        default=90.0, metadata=option(help="horizontal field of view of the training camera (vpr-sim: 90)")
+    )
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.node_drop < 1.0:
-            raise ValueError(f"node_drop is a probability below 1, got {self.node_drop}")
-        if not self.scale_jitter >= 0.0:
-            raise ValueError(f"scale_jitter is a deviation (>= 0), got {self.scale_jitter}")
-        if not 0.0 <= self.turn_deg < 90.0:
-            raise ValueError(f"turn_deg is an angle from 0 to below 90 degrees, got {self.turn_deg}")
-        if not 0.0 < self.turn_fov_deg < 180.0:
-            raise ValueError(f"turn_fov_deg is a field of view between 0 and 180 degrees, got {self.turn_fov_deg}")
+        for name, (ok, what) in _LIMITS.items():
+            value = getattr(self, name)
+            if not ok(value):
+                raise ValueError(f"{name} is {what}, got {value}")
+
+
+#: The valid ranges ``TrainConfig`` checks, and how its errors name them.
+_LIMITS: dict[str, tuple[Callable[[float], bool], str]] = {
+    "epochs": (lambda v: v >= 1, "a number of passes (at least 1)"),
+    "node_drop": (lambda v: 0.0 <= v < 1.0, "a probability below 1"),
+    "scale_jitter": (lambda v: v >= 0.0, "a deviation (>= 0)"),
+    "turn_deg": (lambda v: 0.0 <= v < 90.0, "an angle from 0 to below 90 degrees"),
+    "turn_fov_deg": (lambda v: 0.0 < v < 180.0, "a field of view between 0 and 180 degrees"),
+}
 
 
 #: Feature columns in metres (divided by ``xyz_scale``): what a depth error scales.
@@ -111,7 +149,9 @@ def augment(
     return x, m, a
 
 
-def _batches(data: PaddedSet, size: int, rng: np.random.Generator | None):
+def batches(data: PaddedSet, size: int, rng: np.random.Generator | None = None):
+    """The set as torch batches ``(features, mask, adjacency, target)`` of ``size`` graphs, shuffled with
+    ``rng`` (in order without): the runtime's padded inputs (``pad_batch``) as tensors."""
     order = rng.permutation(len(data)) if rng is not None else np.arange(len(data))
     for s in range(0, len(order), size):
         i = order[s : s + size]
@@ -138,7 +178,7 @@ def predict(
         raise ValueError(f"unknown embedding {embedding!r}; valid: {', '.join(EMBEDDINGS)}")
     net.eval()
     embs, logps = [], []
-    for x, m, a, _ in _batches(data, batch_size, None):
+    for x, m, a, _ in batches(data, batch_size):
         e, lp = net(x, m, a)
         if embedding == "x_gd":
             e = F.normalize(net.descriptor(x, m, a), dim=-1)
@@ -159,19 +199,12 @@ def train(
     out = Path(out)
     split_cfg = split_cfg or SplitConfig(seed=cfg.seed)
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed)
     gd = GraphDataset.load_many(graphs)
-    parts = split(gd, split_cfg)
-    columns, names = feature_columns(gd.config, cfg.features)
-    metric = [i for i, n in enumerate(names) if n in METRIC_COLUMNS]
-    turn = TurnColumns.of(names)
-    train_places = sorted({int(p) for p in gd.place[parts["train"]]})
-    place_to_class = {p: c for c, p in enumerate(train_places)}
-    sets = {k: pad(gd, v, cfg.kmax, columns, place_to_class) for k, v in parts.items()}
+    data = GraphSplit.of(gd, split_cfg, cfg.features, cfg.kmax)
+    sets = data.padded_parts()
     mcfg = ModelConfig(
-        in_channels=len(columns),
-        num_classes=len(train_places),
+        in_channels=len(data.columns),
+        num_classes=len(data.class_to_place),
         kmax=cfg.kmax,
         hidden=cfg.hidden,
         gru_size=cfg.gru_size,
@@ -181,16 +214,57 @@ def train(
         embedding_dim=cfg.embedding_dim,
     )
     net = GraphVPRNet(mcfg)
-    proxies = torch.nn.Parameter(torch.randn(mcfg.num_classes, cfg.embedding_dim) * 0.1)
+    t0 = time.perf_counter()
+    history, best_epoch = fit(net, sets, cfg, data.names, progress)
+    metrics = evaluate(net, sets, data)
+    metrics |= {
+        "best_epoch": best_epoch,
+        "epochs_run": len(history),
+        "seconds": time.perf_counter() - t0,
+        "chance": 1.0 / mcfg.num_classes,
+        "sizes": {k: len(v) for k, v in sets.items()},
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_VERSION,
+        "code_version": code_version(),
+        "state_dict": net.state_dict(),
+        "model_config": mcfg.to_json(),
+        "train_config": asdict(cfg),
+        "split_config": asdict(split_cfg),
+        "graph_config": gd.config.to_json(),
+        "feature_names": data.names,
+        "kmax": cfg.kmax,
+        "classes": class_table_json(),
+        "class_to_place": data.class_to_place,
+        "metrics": metrics,
+    }
+    path = save_checkpoint(ckpt, out / "checkpoint.pt")
+    (out / "metrics.json").write_text(json.dumps({"metrics": metrics, "history": history}, indent=2) + "\n")
+    _plot_curves(history, out / "curves.png")
+    return path
+
+
+def fit(
+    net: GraphVPRNet, sets: dict[str, PaddedSet], cfg: TrainConfig, names: list[str], progress: bool = True
+) -> tuple[list[dict[str, float]], int]:
+    """Train ``net`` on ``sets["train"]`` (feature columns ``names``) until validation accuracy has not
+    improved for ``cfg.patience`` epochs, and leave it with the weights of its best epoch. Returns the
+    history (loss and validation accuracy per epoch) and the best epoch."""
+    rng = np.random.default_rng(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    metric = [i for i, n in enumerate(names) if n in METRIC_COLUMNS]
+    turn = TurnColumns.of(names)
+    proxies = torch.nn.Parameter(torch.randn(net.config.num_classes, cfg.embedding_dim) * 0.1)
     opt = torch.optim.Adam([*net.parameters(), proxies], lr=cfg.lr, weight_decay=cfg.weight_decay)
     history: list[dict[str, float]] = []
-    best, best_state, best_epoch, stale = -1.0, None, 0, 0
+    best, best_state, best_epoch = -1.0, None, 0
     bar = tqdm(range(cfg.epochs), desc="training", unit="epoch", disable=not progress)
-    t0 = time.perf_counter()
     for epoch in bar:
         net.train()
         total, count = 0.0, 0
-        for x, m, a, y in _batches(sets["train"], cfg.batch_size, rng):
+        for x, m, a, y in batches(sets["train"], cfg.batch_size, rng):
             if len(y) < 2:  # BatchNorm needs two graphs' worth of statistics
                 continue
             emb, logp = net(*augment(x, m, a, cfg, metric, gen, turn))
@@ -208,76 +282,26 @@ def train(
         history.append({"epoch": epoch, "loss": total / max(count, 1), "val_accuracy": val_acc})
         bar.set_postfix(loss=f"{total / max(count, 1):.3f}", val=f"{val_acc:.3f}")
         if val_acc > best:
-            best, best_epoch, stale = val_acc, epoch, 0
+            best, best_epoch = val_acc, epoch
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
-        else:
-            stale += 1
-            if stale >= cfg.patience:
-                break
+        elif epoch - best_epoch >= cfg.patience:
+            break
     bar.close()
     assert best_state is not None
     net.load_state_dict(best_state)
-    metrics = evaluate(net, sets, gd, split_cfg.setting, cfg.kmax, columns, place_to_class)
-    metrics |= {
-        "best_epoch": best_epoch,
-        "epochs_run": len(history),
-        "seconds": time.perf_counter() - t0,
-        "chance": 1.0 / mcfg.num_classes,
-        "sizes": {k: len(v) for k, v in sets.items()},
-    }
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt = out / "checkpoint.pt"
-    torch.save(
-        {
-            "format": "graphvpr-checkpoint",
-            "format_version": 1,
-            "code_version": code_version(),
-            "state_dict": net.state_dict(),
-            "model_config": mcfg.to_json(),
-            "train_config": asdict(cfg),
-            "split_config": asdict(split_cfg),
-            "graph_config": gd.config.to_json(),
-            "feature_names": names,
-            "kmax": cfg.kmax,
-            "classes": class_table_json(),
-            "class_to_place": train_places,
-            "metrics": metrics,
-        },
-        ckpt,
-    )
-    (out / "metrics.json").write_text(json.dumps({"metrics": metrics, "history": history}, indent=2) + "\n")
-    _plot_curves(history, out / "curves.png")
-    return ckpt
+    return history, best_epoch
 
 
-def retrieval_parts(gd: GraphDataset, parts: dict[str, np.ndarray], setting: str) -> tuple[np.ndarray, np.ndarray]:
-    """Database and query graphs: the training part against the test part, or, in the open-set
-    setting, the held-out places' reference drive against their other drives."""
-    if setting == "open-set":
-        return open_set_database(gd, parts["test"])
-    return parts["train"], parts["test"]
-
-
-def evaluate(
-    net: GraphVPRNet,
-    sets: dict[str, PaddedSet],
-    gd: GraphDataset,
-    setting: str,
-    kmax: int,
-    columns: list[int],
-    place_to_class: dict[int, int],
-) -> dict[str, float]:
+def evaluate(net: GraphVPRNet, sets: dict[str, PaddedSet], data: GraphSplit) -> dict[str, float]:
     """Test accuracy on places seen in training (NaN in the open-set setting), and Recall@K of the
-    queries against the database (``retrieval_parts``)."""
+    queries against the database (``GraphSplit.retrieval_parts``)."""
     test = sets["test"]
     _, logp = predict(net, test)
     known = test.target >= 0
     acc = float((logp.argmax(1)[known] == test.target[known]).mean()) if known.any() else float("nan")
     out = {"test_accuracy": acc, "test_graphs_with_unseen_place": int((~known).sum())}
-    if setting == "open-set":
-        db_idx, q_idx = retrieval_parts(gd, {"test": test.index}, setting)
-        db = pad(gd, db_idx, kmax, columns, place_to_class)
-        q = pad(gd, q_idx, kmax, columns, place_to_class)
+    if data.setting == "open-set":
+        db, q = (data.pad(idx) for idx in data.retrieval_parts())
     else:
         db, q = sets["train"], test
     db_emb, _ = predict(net, db)
@@ -304,11 +328,16 @@ def _plot_curves(history: list[dict[str, float]], path: Path) -> None:
     plt.close(fig)
 
 
-def _names(text: str) -> tuple[str, ...]:
-    return tuple(t.strip() for t in text.split(",") if t.strip())
+#: ``vpr-train``'s flags for ``SplitConfig``'s name lists (comma-separated, may be repeated; default the config's).
+SPLIT_FLAGS = {
+    "train_cameras": "cross-view: training cameras",
+    "test_cameras": "cross-view: test cameras",
+    "train_conditions": "cross-condition: training conditions",
+    "test_conditions": "cross-condition: test",
+}
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="vpr-train",
         description="Train the graph place-recognition network "
@@ -321,95 +350,27 @@ def main(argv: list[str] | None = None) -> int:
         help="graph dataset (.npz) from vpr-graphs; several files train on several worlds, their places kept apart",
     )
     p.add_argument("--out", type=Path, required=True, help="run folder to write")
-    p.add_argument("--pooling", choices=POOLINGS, default="gsap", help="global pooling of each unit")
-    p.add_argument("--features", choices=FEATURE_SETS, default="full", help="node features (paper section 4.4)")
-    p.add_argument(
-        "--gsap-order",
-        choices=ORDERS,
-        default="score",
-        help="score: sort nodes by score (order-invariant); paper: as listed",
-    )
-    p.add_argument("--gsap-scores", choices=SCORES, default="bounded", help="bounded s/(1+s), or the paper's raw")
-    p.add_argument("--seed", type=int, default=0, help="seed of the split, the weights and the batches")
-    p.add_argument("--lr", type=float, default=1e-3, help=f"learning rate (Table 2: {TABLE2['lr']})")
-    p.add_argument("--hidden", type=int, default=128, help=f"hidden size (Table 2: {TABLE2['hidden']})")
-    p.add_argument("--weight-decay", type=float, default=1e-4, help=f"Table 2: {TABLE2['weight_decay']}")
-    p.add_argument("--kmax", type=int, default=100, help="nodes kept per graph (Table 2: 50-100)")
-    p.add_argument("--epochs", type=int, default=100, help="at most this many epochs")
-    p.add_argument("--patience", type=int, default=15, help="stop after this many epochs without a better val")
-    p.add_argument("--batch-size", type=int, default=32, help="graphs per batch")
-    p.add_argument(
-        "--metric-weight", type=float, default=1.0, help="weight of the embedding's metric loss (0: NLL only)"
-    )
-    p.add_argument(
-        "--node-drop", type=float, default=0.0, help="augmentation: chance that each node leaves a training graph"
-    )
-    p.add_argument(
-        "--scale-jitter",
-        type=float,
-        default=0.0,
-        help="augmentation: deviation of a log-normal factor on each node's metric features (depth noise)",
-    )
-    p.add_argument(
-        "--turn-deg",
-        type=float,
-        default=0.0,
-        help="augmentation: each training graph seen from a camera turned by up to this many degrees",
-    )
-    p.add_argument(
-        "--turn-fov-deg", type=float, default=90.0, help="horizontal field of view of the training camera (vpr-sim: 90)"
-    )
+    add_options(p, TrainConfig)
     p.add_argument("--setting", choices=SETTINGS, default="mixed", help="how train and test differ (section 4.3)")
-    p.add_argument("--train-cameras", type=_names, default=("forward",), help="cross-view: training cameras")
-    p.add_argument("--test-cameras", type=_names, default=("left",), help="cross-view: test cameras")
-    p.add_argument("--train-conditions", type=_names, default=("dawn",), help="cross-condition: training conditions")
-    p.add_argument("--test-conditions", type=_names, default=("night", "day", "fog"), help="cross-condition: test")
+    for name, text in SPLIT_FLAGS.items():
+        p.add_argument("--" + name.replace("_", "-"), action="append", metavar="A,B", help=text)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        cfg = replace(
-            TrainConfig(),
-            pooling=args.pooling,
-            features=args.features,
-            gsap_order=args.gsap_order,
-            gsap_scores=args.gsap_scores,
-            seed=args.seed,
-            lr=args.lr,
-            hidden=args.hidden,
-            weight_decay=args.weight_decay,
-            kmax=args.kmax,
-            epochs=args.epochs,
-            patience=args.patience,
-            batch_size=args.batch_size,
-            metric_weight=args.metric_weight,
-            node_drop=args.node_drop,
-            scale_jitter=args.scale_jitter,
-            turn_deg=args.turn_deg,
-            turn_fov_deg=args.turn_fov_deg,
-        )
-        split_cfg = SplitConfig(
-            setting=args.setting,
-            seed=args.seed,
-            train_cameras=args.train_cameras,
-            test_cameras=args.test_cameras,
-            train_conditions=args.train_conditions,
-            test_conditions=args.test_conditions,
-        )
+        cfg = config_from_options(TrainConfig, args)
+        lists = {name: tuple(v) for name in SPLIT_FLAGS if (v := comma_values(getattr(args, name)))}
+        split_cfg = SplitConfig(setting=args.setting, seed=args.seed, **lists)
         ckpt = train(args.graphs, args.out, cfg, split_cfg, progress=not args.quiet)
     except (ValueError, FileNotFoundError) as exc:
         p.error(str(exc))
-    m = torch.load(ckpt, weights_only=False)["metrics"]
-    print(
-        json.dumps(
-            {
-                "checkpoint": str(ckpt),
-                **{
-                    k: m[k]
-                    for k in ("test_accuracy", "recall@1", "recall@5", "chance", "best_epoch", "epochs_run", "seconds")
-                },
-            }
-        )
-    )
+    m = read_checkpoint(ckpt)["metrics"]
+    keys = ("test_accuracy", "recall@1", "recall@5", "chance", "best_epoch", "epochs_run", "seconds")
+    print(json.dumps({"checkpoint": str(ckpt), **{k: m[k] for k in keys}}))
     return 0
 
 

@@ -1,7 +1,8 @@
 """Graph construction: a semantic label image and a depth image become a scene graph (the paper's
 Algorithm 1, section 3.2), exactly and in O(H*W) work. torch-free.
 
-Definitions (followed exactly by the fast path here and by the literal reference in ``graph_literal``):
+Definitions (followed exactly by the fast path here and in ``graph_runs``, and by the literal reference in
+``graph_literal``):
 
 - **Pixels.** Pixel (col, row) has its centre at image coordinates ``(u, v) = (col, row)`` (OpenCV's
   convention; the intrinsics must use it too).
@@ -48,19 +49,21 @@ The padded dense form the exported model takes is specified in ``docs/graph-cont
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
-import cv2
 import numpy as np
 
 from vpr.runtime.classes import CLASS_NAMES, DEFAULT_IGNORE, NUM_CLASSES
 from vpr.runtime.frame import Intrinsics
+from vpr.runtime.graph_runs import Runs, component_stats, extract_components, touching_pairs
 
 FEATURE_SETS = ("full", "semantic", "geometric", "invariant")
 NO_DEPTH = ("drop", "keep")
 _GEOMETRIC = ("x", "y", "w", "h", "a")
 _INVARIANT = ("Y", "R", "aw", "ah", "fill", "elen")
+#: Camera intrinsics as ``build_graph`` takes them: an ``Intrinsics`` or ``(fx, fy, cx, cy)``.
+IntrinsicsLike = Intrinsics | tuple[float, float, float, float]
 
 
 @dataclass(frozen=True)
@@ -208,34 +211,55 @@ class SceneGraph:
         if kmax is None or kmax < 1:
             raise ValueError("to_padded needs a positive kmax (the config has none)")
         g = self.truncate(kmax)
-        n, f = g.features.shape
-        feats = np.zeros((kmax, f), dtype=np.float32)
-        feats[:n] = g.features
-        mask = np.zeros(kmax, dtype=np.float32)
-        mask[:n] = 1.0
-        adj = np.zeros((kmax, kmax), dtype=np.float32)
-        adj[:n, :n] = g.adjacency()
-        return PaddedGraph(features=feats, mask=mask, adjacency=adj, num_nodes=n, dropped=g.dropped)
+        p = pad_batch([g], kmax)
+        return PaddedGraph(p["features"][0], p["mask"][0], p["adjacency"][0], num_nodes=g.num_nodes, dropped=g.dropped)
 
 
-def pad_batch(graphs: list[SceneGraph], kmax: int) -> dict[str, np.ndarray]:
+def pad_batch(
+    graphs: Sequence[SceneGraph],
+    kmax: int,
+    columns: Sequence[int] | None = None,
+    adjacency_dtype: type = np.float32,
+) -> dict[str, np.ndarray]:
     """Stack graphs into the batched model inputs ``features [B, kmax, F]``, ``mask [B, kmax]``,
-    ``adjacency [B, kmax, kmax]`` (``docs/graph-contract.md``)."""
-    padded = [g.to_padded(kmax) for g in graphs]
-    if not padded:
-        raise ValueError("pad_batch needs at least one graph")
-    return {
-        "features": np.stack([p.features for p in padded]),
-        "mask": np.stack([p.mask for p in padded]),
-        "adjacency": np.stack([p.adjacency for p in padded]),
-    }
+    ``adjacency [B, kmax, kmax]`` (``docs/graph-contract.md``): each graph's ``kmax`` largest nodes in
+    node order, then zero padding. The one padding of the project: ``to_padded``, the embedder and
+    training all pad through it.
+
+    Args:
+        graphs: the graphs (at least one unless ``columns`` is given).
+        kmax: rows per graph.
+        columns: which feature columns, in which order (a model's ``feature_names`` picked from the
+            graphs' by name); ``None`` keeps all.
+        adjacency_dtype: float32 as the model takes it; training keeps large sets as uint8 (the same 0/1
+            values) and converts each batch.
+    """
+    if kmax < 1:
+        raise ValueError(f"pad_batch needs a positive kmax, got {kmax}")
+    if columns is None:
+        if not graphs:
+            raise ValueError("pad_batch needs at least one graph")
+        columns = range(graphs[0].features.shape[1])
+    cols = np.asarray(columns, dtype=np.intp)
+    feats = np.zeros((len(graphs), kmax, len(cols)), dtype=np.float32)
+    mask = np.zeros((len(graphs), kmax), dtype=np.float32)
+    adj = np.zeros((len(graphs), kmax, kmax), dtype=adjacency_dtype)
+    for b, graph in enumerate(graphs):
+        g = graph.truncate(kmax)
+        n = g.num_nodes
+        feats[b, :n] = g.features[:, cols]
+        mask[b, :n] = 1.0
+        i, j = g.edges[:, 0], g.edges[:, 1]
+        adj[b, i, j] = 1
+        adj[b, j, i] = 1
+    return {"features": feats, "mask": mask, "adjacency": adj}
 
 
 # -- input checks ------------------------------------------------------------------------------------
 
 
 def check_inputs(
-    labels: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics | tuple[float, float, float, float]
+    labels: np.ndarray, depth: np.ndarray, intrinsics: IntrinsicsLike
 ) -> tuple[np.ndarray, np.ndarray, Intrinsics]:
     """Validate and normalise the inputs of ``build_graph`` (shared with the literal reference)."""
     labels = np.asarray(labels)
@@ -265,7 +289,7 @@ def check_inputs(
     return np.ascontiguousarray(labels, dtype=np.uint8), np.asarray(depth, dtype=np.float32), intrinsics
 
 
-# -- the fast path -----------------------------------------------------------------------------------
+# -- building a graph: the fast path (its blob finding is in graph_runs) and the assembly both paths share
 
 
 @dataclass
@@ -280,200 +304,16 @@ class Blobs:
 
 
 def build_graph(
-    labels: np.ndarray,
-    depth: np.ndarray,
-    intrinsics: Intrinsics | tuple[float, float, float, float],
-    config: GraphConfig | None = None,
+    labels: np.ndarray, depth: np.ndarray, intrinsics: IntrinsicsLike, config: GraphConfig | None = None
 ) -> SceneGraph:
     """The scene graph of one frame (see the module docstring for every definition)."""
     config = config or GraphConfig()
     labels, depth, K = check_inputs(labels, depth, intrinsics)
     runs = Runs.of(labels)
-    comp_label, box, carea = extract_components(labels, runs, config)
-    blobs, z, first = component_stats(runs, depth, comp_label, box, carea, config.min_blob_area)
+    comp_label, box, carea = extract_components(labels, runs, config.ignore_labels, config.min_blob_area)
+    area, uv, z, first = component_stats(runs, depth, len(comp_label), config.min_blob_area)
+    blobs = Blobs(comp_label, area, box, uv, carea)
     return assemble(blobs, z, first, labels.shape, K, config, pairs=lambda n: touching_pairs(runs, n))
-
-
-@dataclass
-class Runs:
-    """Maximal horizontal runs of equal labels, in raster order. A run never crosses a row end, and a
-    run of a class that makes blobs lies inside one 8-connected component (``comp``, -1 for ignored
-    classes, filled in once the components are known)."""
-
-    start: np.ndarray  # (R,) flat index of the first pixel
-    length: np.ndarray  # (R,)
-    row: np.ndarray  # (R,)
-    col0: np.ndarray  # (R,) first column
-    col1: np.ndarray  # (R,) last column
-    label: np.ndarray  # (R,) uint8
-    width: int
-    comp: np.ndarray | None = None
-
-    @classmethod
-    def of(cls, labels: np.ndarray) -> Runs:
-        h, w = labels.shape
-        flat = labels.ravel()
-        brk = flat[1:] != flat[:-1]
-        brk[w - 1 :: w] = True
-        start = np.concatenate(([0], np.flatnonzero(brk) + 1))
-        length = np.diff(np.append(start, h * w))
-        row, col0 = np.divmod(start, w)
-        return cls(start, length, row, col0, col0 + length - 1, flat[start], w)
-
-    def by_class(self) -> dict[int, tuple[tuple[int, int, int, int], np.ndarray]]:
-        """For every class present: its bounding box ``(x, y, w, h)`` and the indices of its runs."""
-        order = np.argsort(self.label, kind="stable")
-        cls, row = self.label[order], self.row[order]
-        c0, c1 = self.col0[order], self.col1[order]
-        first = np.flatnonzero(np.concatenate(([True], cls[1:] != cls[:-1])))
-        x0 = np.minimum.reduceat(c0, first)
-        x1 = np.maximum.reduceat(c1, first)
-        last = np.append(first[1:], len(cls))
-        return {
-            int(cls[i]): (
-                (int(x0[k]), int(row[i]), int(x1[k] - x0[k] + 1), int(row[last[k] - 1] - row[i] + 1)),
-                order[i : last[k]],
-            )
-            for k, i in enumerate(first)
-        }
-
-
-def extract_components(labels: np.ndarray, runs: Runs, config: GraphConfig) -> tuple[np.ndarray, ...]:
-    """Every 8-connected component of the non-ignored classes (small ones included: ``assemble``
-    filters them): its class, bounding box and external-contour area (zeros for the components
-    smaller than ``min_blob_area``); sets ``runs.comp``.
-
-    Class by class, each inside the bounding box of its pixels, so the work is about twice the image,
-    not once per class.
-    """
-    ignore = set(config.ignore_labels)
-    runs.comp = np.full(len(runs.start), -1, dtype=np.int32)
-    comp_label, boxes, careas = [], [], []
-    n_total = 0
-    for c, ((x0, y0, bw, bh), rc) in sorted(runs.by_class().items()):
-        if c in ignore:
-            continue
-        sub = labels[y0 : y0 + bh, x0 : x0 + bw]
-        mask = (sub == c).view(np.uint8)
-        # 16-bit labels are faster; a box of at most 4 * 65535 pixels holds fewer than 65536 components.
-        ltype = cv2.CV_16U if sub.size <= 4 * 65535 else cv2.CV_32S
-        n, lab = cv2.connectedComponents(mask, connectivity=8, ltype=ltype)
-        # A run lies in one component, the one of its first pixel. Global ids: n_total + local - 1.
-        local = lab[runs.row[rc] - y0, runs.col0[rc] - x0].astype(np.int32)
-        runs.comp[rc] = local + (n_total - 1)
-        big = np.bincount(local, weights=runs.length[rc], minlength=n) >= config.min_blob_area
-        box = np.zeros((n - 1, 4), dtype=np.int32)
-        carea = np.zeros(n - 1, dtype=np.float64)
-        if big.any():  # boxes and contour areas are needed only for components that become nodes
-            # External contours: with RETR_CCOMP a component inside another's hole is top level too,
-            # so every top-level contour is the outer boundary of exactly one component. Its bounding
-            # rectangle is the component's bounding box.
-            contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
-            for k, cont in enumerate(contours):
-                if hier[0, k, 3] == -1:
-                    px, py = cont[0, 0]
-                    j = lab[py, px]
-                    if big[j]:
-                        carea[j - 1] = cv2.contourArea(cont)
-                        box[j - 1] = cv2.boundingRect(cont)
-        box[:, 0] += x0
-        box[:, 1] += y0
-        comp_label.append(np.full(n - 1, c, dtype=np.uint8))
-        boxes.append(box)
-        careas.append(carea)
-        n_total += n - 1
-    if not comp_label:
-        return np.zeros(0, np.uint8), np.zeros((0, 4), np.int32), np.zeros(0)
-    return np.concatenate(comp_label), np.concatenate(boxes), np.concatenate(careas)
-
-
-def component_stats(
-    runs: Runs,
-    depth: np.ndarray,
-    comp_label: np.ndarray,
-    box: np.ndarray,
-    carea: np.ndarray,
-    min_area: int = 1,
-) -> tuple[Blobs, np.ndarray, np.ndarray]:
-    """Pixel count, centroid, first pixel (raster order) and median valid depth (NaN where none) of
-    every component, from the runs (the depth only for components of at least ``min_area`` pixels;
-    NaN for the others, which ``assemble`` drops anyway).
-
-    Sorting the runs (stably, by component) instead of the pixels groups the pixels by component and
-    keeps raster order inside each group, so a group's first element is the component's first pixel;
-    counts and centroids are sums over runs.
-    """
-    n = len(comp_label)
-    z = np.full(n, np.nan, dtype=np.float64)
-    if n == 0:
-        blobs = Blobs(comp_label, np.zeros(0, np.int64), box, np.zeros((0, 2)), carea)
-        return blobs, z, np.zeros(0, np.int64)
-    assert runs.comp is not None
-    ro = np.argsort(runs.comp, kind="stable")
-    ro = ro[runs.comp[ro] >= 0]
-    s, ln, ids = runs.start[ro], runs.length[ro], runs.comp[ro]
-    area = np.bincount(ids, weights=ln, minlength=n).astype(np.int64)
-    sum_x = np.bincount(ids, weights=ln * runs.col0[ro] + ln * (ln - 1) / 2.0, minlength=n)
-    sum_y = np.bincount(ids, weights=ln * runs.row[ro], minlength=n)
-    uv = np.stack([sum_x / area, sum_y / area], axis=1)
-    group_start = np.searchsorted(ids, np.arange(n + 1))  # the runs of component i start here
-    first = s[group_start[:-1]].astype(np.int64)
-    # Pixels in grouped order: the concatenation of arange(s[r], s[r] + ln[r]) over the sorted runs.
-    csum = np.cumsum(ln)
-    order = np.repeat(s - (csum - ln), ln)
-    order += np.arange(int(csum[-1]))
-    pix_start = np.concatenate(([0], csum))[group_start]
-    # np.take with mode="clip" skips the bounds error path: the fastest gather numpy offers here
-    # (fancy indexing takes twice as long). The indices are in range by construction.
-    d = np.take(depth.ravel(), order, mode="clip")
-    valid = np.isfinite(d) & (d > 0)
-    for i in np.flatnonzero(area >= min_area):  # components too small to be nodes need no depth
-        a, b = pix_start[i], pix_start[i + 1]
-        ok = valid[a:b]
-        vals = d[a:b] if np.count_nonzero(ok) == b - a else d[a:b][ok]  # (dense depth: no copy)
-        m = len(vals)
-        if m:
-            half = m // 2
-            part = np.partition(vals, half)  # (one kth: a two-kth partition is ten times slower)
-            upper = float(part[half])
-            z[i] = upper if m % 2 else (float(part[:half].max()) + upper) / 2
-    return Blobs(comp_label, area, box, uv, carea), z, first
-
-
-def touching_pairs(runs: Runs, n: int) -> np.ndarray:
-    """Unique (i, j), i < j, of components that are 8-neighbours somewhere, from the runs: O(runs).
-
-    Two runs touch when they are consecutive in one row, or lie in consecutive rows with column
-    ranges that overlap once widened by one pixel (the diagonal neighbours). Each run of a row meets
-    a contiguous range of the runs of the row above, found by binary search.
-    """
-    if n == 0 or runs.comp is None:
-        return np.zeros((0, 2), dtype=np.int64)
-    comp, row, w = runs.comp, runs.row, runs.width
-    same_row = row[1:] == row[:-1]
-    a_parts, b_parts = [comp[:-1][same_row]], [comp[1:][same_row]]
-    below = int(np.searchsorted(row, 1))  # runs are in raster order: rows 1.. start here
-    if below < len(row):
-        up = (row[below:] - 1) * w
-        end_flat = runs.start + runs.length - 1  # sorted, as the runs tile the image in raster order
-        lo = np.searchsorted(end_flat, up + np.maximum(runs.col0[below:] - 1, 0), side="left")
-        hi = np.searchsorted(runs.start, up + np.minimum(runs.col1[below:] + 1, w - 1), side="right")
-        cnt = hi - lo
-        offs = np.repeat(lo - (np.cumsum(cnt) - cnt), cnt) + np.arange(int(cnt.sum()))
-        a_parts.append(comp[offs])
-        b_parts.append(np.repeat(comp[below:], cnt))
-    a = np.concatenate(a_parts).astype(np.int64)
-    b = np.concatenate(b_parts).astype(np.int64)
-    ok = (a >= 0) & (b >= 0) & (a != b)
-    a, b = a[ok], b[ok]
-    k = np.minimum(a, b) * n + np.maximum(a, b)
-    if n * n <= 1 << 22:  # a dense table of all pairs is cheaper than sorting the keys
-        seen = np.zeros(n * n, dtype=bool)
-        seen[k] = True
-        u = np.flatnonzero(seen)
-    else:
-        u = np.unique(k)
-    return np.stack([u // n, u % n], axis=1)
 
 
 def assemble(

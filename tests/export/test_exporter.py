@@ -116,3 +116,18 @@ def test_vpr_export_takes_a_segmenter_checkpoint_too(tiny_segmenter, tmp_path, c
     with pytest.raises(SystemExit):  # --graphs is the graph model's flag: argparse names it
         main([str(ckpt), "--out", str(tmp_path / "x.onnx"), "--graphs", "g.npz"])
     assert "unrecognized arguments: --graphs" in capsys.readouterr().err
+
+
+def test_the_runtime_gives_the_model_what_training_gave_it(tiny_model, tiny_checkpoint, tiny_dense_graphs):
+    from vpr.models.data import GraphSplit
+    from vpr.models.train import batches
+    from vpr.runtime.graph_dataset import GraphDataset
+
+    _, ckpt = load_checkpoint(tiny_checkpoint)
+    gd = GraphDataset.load(tiny_dense_graphs)
+    data = GraphSplit.of_checkpoint(gd, ckpt)
+    idx = data.parts["test"]
+    x, m, a, _ = next(batches(data.pad(idx), len(idx)))
+    runtime = Embedder(tiny_model).pad([gd[int(i)] for i in idx])
+    for name, t in (("features", x), ("mask", m), ("adjacency", a)):
+        assert runtime[name].dtype == np.float32 and np.array_equal(runtime[name], t.numpy()), name

@@ -1,5 +1,7 @@
 """``vpr-recipe`` rebuilds every shipped file from nothing: here with tiny worlds and a few epochs."""
 
+from __future__ import annotations
+
 import json
 
 import numpy as np

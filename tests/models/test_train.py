@@ -1,3 +1,5 @@
+from __future__ import annotations
+
 import json
 
 import numpy as np
@@ -13,7 +15,7 @@ FAST = TrainConfig(kmax=50, hidden=64, epochs=40, patience=10)
 
 def test_a_tiny_run_learns_places_in_seconds(tiny_dense_graphs, tmp_path):
     ckpt = train(tiny_dense_graphs, tmp_path / "run", FAST, progress=False)
-    c = torch.load(ckpt, weights_only=False)
+    c = torch.load(ckpt, weights_only=True)
     m = c["metrics"]
     assert m["chance"] == 0.25
     assert m["test_accuracy"] > 2 * m["chance"]  # far above chance on positions never seen in training
@@ -37,8 +39,8 @@ def test_a_tiny_run_learns_places_in_seconds(tiny_dense_graphs, tmp_path):
 
 def test_runs_are_reproducible(tiny_dense_graphs, tmp_path):
     cfg = TrainConfig(kmax=50, hidden=32, epochs=3, patience=3, pooling="mean")
-    a = torch.load(train(tiny_dense_graphs, tmp_path / "a", cfg, progress=False), weights_only=False)
-    b = torch.load(train(tiny_dense_graphs, tmp_path / "b", cfg, progress=False), weights_only=False)
+    a = torch.load(train(tiny_dense_graphs, tmp_path / "a", cfg, progress=False), weights_only=True)
+    b = torch.load(train(tiny_dense_graphs, tmp_path / "b", cfg, progress=False), weights_only=True)
     for k, v in a["state_dict"].items():
         torch.testing.assert_close(v, b["state_dict"][k])
 
@@ -107,7 +109,7 @@ def test_vpr_eval_reports_retrieval_and_draws_the_pr_curve(tiny_dense_graphs, tm
     ckpt = train(tiny_dense_graphs, tmp_path / "run", FAST, progress=False)
     assert eval_main([str(ckpt), str(tiny_dense_graphs), "--json"]) == 0
     m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    saved = torch.load(ckpt, weights_only=False)["metrics"]
+    saved = torch.load(ckpt, weights_only=True)["metrics"]
     assert m["accuracy"] == pytest.approx(saved["test_accuracy"])
     assert m["recall@1"] == pytest.approx(saved["recall@1"])
     assert 0.0 < m["pr_auc"] <= 1.0 and 0.0 <= m["recall@100%precision"] <= 1.0
@@ -152,7 +154,7 @@ def test_open_set_trains_without_the_held_out_places(tiny_dense_graphs, tmp_path
         SplitConfig(setting="open-set"),
         progress=False,
     )
-    m = torch.load(ckpt, weights_only=False)["metrics"]
+    m = torch.load(ckpt, weights_only=True)["metrics"]
     assert np.isnan(m["test_accuracy"]) and m["test_graphs_with_unseen_place"] == len(parts["test"])
     assert 0.0 <= m["recall@1"] <= 1.0
 
@@ -186,6 +188,51 @@ def test_augmentation_drops_nodes_with_their_edges_and_scales_metric_columns():
 def test_training_on_two_worlds_keeps_their_places_apart(tiny_dense_graphs, tmp_path):
     cfg = TrainConfig(kmax=50, hidden=32, epochs=2, patience=2, node_drop=0.1, scale_jitter=0.05)
     c = torch.load(
-        train([tiny_dense_graphs, tiny_dense_graphs], tmp_path / "two", cfg, progress=False), weights_only=False
+        train([tiny_dense_graphs, tiny_dense_graphs], tmp_path / "two", cfg, progress=False), weights_only=True
     )
     assert c["model_config"]["num_classes"] == 8 and c["class_to_place"] == list(range(8))
+
+
+def _contract_graphs(config):
+    """A tiny literal scene, an empty graph (all sky) and seeded random scenes of many blobs."""
+    from vpr.runtime.classes import CLASS_IDS, NUM_CLASSES
+    from vpr.runtime.graph import build_graph
+
+    k = (10.0, 10.0, 3.5, 2.5)
+    b, r, s, c = CLASS_IDS["building"], CLASS_IDS["road"], CLASS_IDS["sky"], CLASS_IDS["car"]
+    scene = np.array([[s] * 8, [b, b, b, s, s, s, s, s], [b, b, b, c, c, s, s, s], [r] * 8], dtype=np.uint8)
+    graphs = [
+        build_graph(scene, np.full(scene.shape, 5.0, np.float32), k, config),
+        build_graph(np.full((4, 4), s, np.uint8), np.ones((4, 4), np.float32), k, config),
+    ]
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        labels = np.kron(rng.integers(0, NUM_CLASSES, (6, 8)), np.ones((3, 3), np.int64)).astype(np.uint8)
+        depth = rng.uniform(1.0, 30.0, labels.shape).astype(np.float32)
+        depth[rng.random(labels.shape) < 0.1] = np.nan
+        graphs.append(build_graph(labels, depth, (20.0, 20.0, 11.5, 8.5), config))
+    return graphs
+
+
+def test_training_pads_the_graphs_exactly_as_the_runtime_does(tmp_path):
+    from vpr.models.data import feature_columns, pad
+    from vpr.models.train import batches
+    from vpr.runtime.graph import GraphConfig, feature_names
+    from vpr.runtime.graph_dataset import GraphRecord, write_graphs
+
+    config = GraphConfig(min_blob_area=1, kmax=None)
+    graphs = _contract_graphs(config)
+    records = [GraphRecord(i, "s", "day", "forward", i, f"f{i}") for i in range(len(graphs))]
+    gd = GraphDataset.load(write_graphs(tmp_path / "g.npz", graphs, records, config, "test", "test"))
+    kmax = 6
+    assert graphs[1].num_nodes == 0 and max(g.num_nodes for g in graphs) > kmax  # padding and truncation
+    for features in ("full", "semantic", "geometric"):  # all of the file's columns, or some of them
+        columns, names = feature_columns(gd.config, features)
+        got = list(zip(*batches(pad(gd, np.arange(len(gd)), kmax, columns, {}), 3), strict=True))
+        x, m, a = (torch.cat(t).numpy() for t in got[:3])
+        # the runtime: each graph's padded form, the model's columns picked by name (as the Embedder does)
+        padded = [g.to_padded(kmax) for g in graphs]
+        pick = [feature_names(config).index(n) for n in names]
+        for mine, theirs in ((x, [p.features[:, pick] for p in padded]), (m, [p.mask for p in padded])):
+            assert mine.dtype == np.float32 and np.array_equal(mine, np.stack(theirs))
+        assert a.dtype == np.float32 and np.array_equal(a, np.stack([p.adjacency for p in padded]))
