@@ -98,7 +98,7 @@ def frame_graphs(
     """The frame's graph for each (system, label source): segmented once per segmenter (its confusion
     against the frame's labels added to ``confusions`` under ``(path, name)``), built once per graph
     config and labels."""
-    from vpr.models.train_seg import confusion  # numpy metrics (the module imports torch)
+    from vpr.models.seg_metrics import confusion
 
     assert frame.labels is not None, "the benchmark needs worlds with label images"
     labels = {}
@@ -127,7 +127,7 @@ def run_world(
     progress: bool,
 ) -> tuple[list[dict], list[dict]]:
     """Recall rows and mIoU rows of one world (models from ``open_systems``)."""
-    from vpr.models.train_seg import mean_iou  # numpy metrics (the module imports torch)
+    from vpr.models.seg_metrics import mean_iou
 
     # (set, system, labels) -> embeddings; places per set
     emb: dict[tuple[str, str, str], np.ndarray] = {}

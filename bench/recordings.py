@@ -39,7 +39,8 @@ from vpr.runtime.db_cli import build_db, evaluate_db
 from vpr.runtime.frame import Frame, FrameMeta, Intrinsics
 from vpr.runtime.metrics import PoseTolerance
 from vpr.runtime.readers import SimDataset, open_dataset
-from vpr.runtime.readers.rosbag import RosbagDataset, write_rosbag1, write_rosbag2
+from vpr.runtime.readers.rosbag import RosbagDataset
+from vpr.runtime.readers.rosbag_write import write_rosbag1, write_rosbag2
 from vpr.runtime.readers.tum import TumDataset, write_tum
 from vpr.runtime.segmenter import Segmenter
 

@@ -36,17 +36,17 @@ def main() -> None:
     ]
     for ckpt in args.checkpoints:
         net, meta = load_checkpoint(ckpt)
-        real, _ = ex._real_graphs(meta, args.graphs, limit=args.limit)
+        real, _ = ex.real_graphs(meta, args.graphs, limit=args.limit)
         n = len(real["mask"])
         data = PaddedSet(real["features"], real["mask"], real["adjacency"], np.zeros(n, np.int64), np.zeros(n), None)
         stats = gsap_score_stats(net, data)
         with tempfile.TemporaryDirectory() as tmp:
             fp32, int8 = Path(tmp) / "f.onnx", Path(tmp) / "q.onnx"
-            wrapped = ex._Exported(net, False).eval()
-            ex._torch_export(wrapped, fp32, meta["kmax"], net.config.in_channels, ex.ExportConfig())
-            ex._quantize(fp32, int8)
-            a = ex._run_ort(open_session(int8, threads=1), real)
-            b = ex._run_ort(open_session(fp32, threads=1), real)
+            wrapped = ex.ExportedNet(net, False).eval()
+            ex.export_onnx(wrapped, fp32, meta["kmax"], net.config.in_channels, ex.ExportConfig())
+            ex.quantize(fp32, int8)
+            a = ex.run_embeddings(open_session(int8, threads=1), real)
+            b = ex.run_embeddings(open_session(fp32, threads=1), real)
         cos = np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
         lines.append(
             f"| {ckpt.parent.name} | {net.config.gsap_scores} | {stats['gsap_score_max']:.3g} | "

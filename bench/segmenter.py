@@ -43,7 +43,7 @@ SETTINGS = {f"{name} ({t.kind(DATABASE)})": t for name, t in PAPER_SETTINGS.item
 
 def segmentation_quality(ds: Dataset, seg: Segmenter, stride: int) -> list[dict]:
     """mIoU and pixel accuracy per condition and camera (every ``stride``-th frame)."""
-    from vpr.models.train_seg import evaluate_segmenter  # numpy metrics; the module imports torch
+    from vpr.models.seg_metrics import evaluate_segmenter
 
     rows = []
     for cam in ds.cameras:

@@ -51,8 +51,8 @@ from vpr.export.onnx_file import (
 from vpr.export.segmenter import main as export_segmenter_main
 from vpr.models.checkpoint import CHECKPOINT_FORMAT, checkpoint_format, load_checkpoint, read_checkpoint
 from vpr.models.data import GraphSplit, PaddedSet
+from vpr.models.seg_checkpoint import CHECKPOINT_KIND as SEGMENTER_CHECKPOINT
 from vpr.models.train import predict
-from vpr.models.train_seg import CHECKPOINT_KIND as SEGMENTER_CHECKPOINT
 from vpr.runtime.embedder import MODEL_FORMAT, MODEL_FORMAT_VERSION, open_session
 from vpr.runtime.graph_dataset import GraphDataset
 from vpr.runtime.metrics import fit_match_calibration, top_k
@@ -260,16 +260,6 @@ def quantize(src: Path, dst: Path) -> None:
     # per tensor: per_channel=True produced a model onnxruntime would not load (notes/trials.md)
     with quiet():
         quantize_dynamic(str(src), str(dst), per_channel=False, weight_type=QuantType.QInt8)
-
-
-# bench/score_bounds.py imports these under their former private names; they can go once it uses the public ones.
-_real_graphs, _Exported, _torch_export, _quantize, _run_ort = (
-    real_graphs,
-    ExportedNet,
-    export_onnx,
-    quantize,
-    run_embeddings,
-)
 
 
 def build_parser() -> argparse.ArgumentParser:

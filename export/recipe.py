@@ -39,8 +39,9 @@ from pathlib import Path
 from vpr.export.calibrate import calibrate
 from vpr.export.exporter import export_model
 from vpr.export.segmenter import export_segmenter
+from vpr.models.seg_config import SegTrainConfig
 from vpr.models.train import TrainConfig, train
-from vpr.models.train_seg import SegTrainConfig, train_segmenter
+from vpr.models.train_seg import train_segmenter
 from vpr.runtime.db_cli import build_db
 from vpr.runtime.graph import GraphConfig
 from vpr.runtime.graph_dataset import build_graph_dataset

@@ -5,7 +5,7 @@ without label images.
 
 (``vpr-export`` hands a checkpoint whose ``format``, or ``kind`` in older ones, is ``"segmenter"`` to
 ``main`` here.) The model takes ``image [B, C, H, W]`` float32, the frame as
-``vpr.models.train_seg.network_input`` prepares it, with a dynamic batch and the checkpoint's fixed ``H``
+``vpr.models.seg_input.network_input`` prepares it, with a dynamic batch and the checkpoint's fixed ``H``
 and ``W``, and gives ``logits [B, K, H, W]`` float32; channel ``k`` scores our class id ``classes[k]``.
 Exported with ``torch.onnx.export(dynamo=True)``, opset 18.
 
@@ -45,8 +45,9 @@ from vpr.export.onnx_file import (
     written,
 )
 from vpr.models.checkpoint import checkpoint_format, read_checkpoint
+from vpr.models.seg_checkpoint import CHECKPOINT_KIND, load_segmenter
+from vpr.models.seg_input import network_input
 from vpr.models.segnet import SegNet
-from vpr.models.train_seg import CHECKPOINT_KIND, load_segmenter, network_input
 from vpr.runtime.embedder import open_session
 from vpr.runtime.segmenter import SEGMENTER_FORMAT, SEGMENTER_FORMAT_VERSION
 

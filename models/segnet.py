@@ -276,7 +276,7 @@ class SegNet(nn.Module):
         config: the architecture (``SEG_PRESETS`` or a ``SegConfig``).
 
     Shapes:
-        ``image [B, in_channels, H, W]`` float32, already normalised (``vpr.models.train_seg.network_input``),
+        ``image [B, in_channels, H, W]`` float32, already normalised (``vpr.models.seg_input.network_input``),
         ``H`` and ``W`` multiples of 16 -> ``logits [B, num_classes, H, W]`` float32. Output channel
         ``k`` is class id ``k`` of ``vpr.runtime.classes``.
     """

@@ -46,32 +46,15 @@ from tqdm import tqdm
 
 from vpr.models.config_cli import add_options, config_from_options
 from vpr.models.seg_augment import augment
-from vpr.models.seg_checkpoint import CHECKPOINT_KIND, load_segmenter, save_segmenter
+from vpr.models.seg_checkpoint import load_segmenter, save_segmenter
 from vpr.models.seg_config import SegTrainConfig
 from vpr.models.seg_data import FrameArrays, Split, class_weights, load_frames, require_labels, spread, validation_split
 from vpr.models.seg_input import MAX_DEPTH, RGB_SCALE, input_statistics, network_input
-from vpr.models.seg_metrics import confusion, evaluate_segmenter, mean_iou, score_predictions
+from vpr.models.seg_metrics import confusion, mean_iou, score_predictions
 from vpr.models.segnet import STRIDE, SegNet, count_macs, count_parameters
 from vpr.runtime.classes import CLASS_IDS, CLASS_NAMES, NUM_CLASSES, colorize
 from vpr.runtime.readers import Dataset, open_frames
 from vpr.runtime.readers.cli import add_filter_arguments, filter_values
-
-#: Importable from here as before the split: ``export/`` (``CHECKPOINT_KIND``, ``load_segmenter``,
-#: ``network_input``, ``SegTrainConfig``), ``baselines/`` and ``bench/`` (the metrics), the tests.
-__all__ = [
-    "CHECKPOINT_KIND",
-    "PROG",
-    "SegTrainConfig",
-    "build_parser",
-    "confusion",
-    "evaluate_segmenter",
-    "load_segmenter",
-    "main",
-    "mean_iou",
-    "network_input",
-    "plot_predictions",
-    "train_segmenter",
-]
 
 PROG = "vpr-train-seg"
 #: Target value of pixels left out of the loss.

@@ -142,7 +142,8 @@ def tiny_segmenter(tmp_path_factory, tiny_world) -> Path:
     pytest.importorskip("torch")
     pytest.importorskip("onnxscript")
     from vpr.export.segmenter import export_segmenter
-    from vpr.models.train_seg import SegTrainConfig, train_segmenter
+    from vpr.models.seg_config import SegTrainConfig
+    from vpr.models.train_seg import train_segmenter
 
     root = tmp_path_factory.mktemp("seg")
     cfg = SegTrainConfig(

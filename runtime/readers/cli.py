@@ -20,7 +20,7 @@ poses as ``groundtruth.txt``, no labels or place ids; depth beyond 13.107 m, the
 holds at TUM's 5000 units a metre, is written as no reading: ``--tum-depth-scale 1000`` stores millimetres
 instead, to 65.535 m, for outdoor worlds, read back with ``--depth-scale 1000``); ``--to rosbag2``, a ROS
 2 bag folder (sqlite3), and ``--to rosbag1``, a ROS 1 ``.bag`` file
-(``vpr.runtime.readers.rosbag.write_rosbag2``/``write_rosbag1``: realsense2_camera's topics, 16UC1
+(``vpr.runtime.readers.rosbag_write.write_rosbag2``/``write_rosbag1``: realsense2_camera's topics, 16UC1
 millimetre depth, CameraInfo, the poses as ``/camera/pose``, 10 Hz from 1000000000.0 s). It prints how to
 read the recording back.
 

@@ -96,7 +96,6 @@ from vpr.runtime.readers.base import (
 from vpr.runtime.readers.rosbag_messages import decode_colour, decode_depth, stamp_text
 from vpr.runtime.readers.rosbag_scan import BagScan, MessageCursor, MessageKey, open_reader, scan_bag
 from vpr.runtime.readers.rosbag_topics import RosbagOptions, choose_topics, parse_intrinsics
-from vpr.runtime.readers.rosbag_write import write_rosbag1, write_rosbag2
 from vpr.runtime.readers.tum import associate
 
 FORMAT_NAME = "rosbag"
@@ -294,6 +293,4 @@ __all__ = [
     "RosbagDataset",
     "bag_name",
     "is_rosbag",
-    "write_rosbag1",
-    "write_rosbag2",
 ]

@@ -11,8 +11,8 @@ pytest.importorskip("embreex")
 pytest.importorskip("onnxscript")
 
 from vpr.export.recipe import Recipe, rebuild_defaults
+from vpr.models.seg_config import SegTrainConfig
 from vpr.models.train import TrainConfig
-from vpr.models.train_seg import SegTrainConfig
 from vpr.sim.config import preset
 
 

@@ -22,7 +22,10 @@ from vpr.export.segmenter import (  # noqa: E402
     main,
     segmenter_id,
 )
-from vpr.models.train_seg import SegTrainConfig, load_segmenter, network_input, train_segmenter  # noqa: E402
+from vpr.models.seg_checkpoint import load_segmenter  # noqa: E402
+from vpr.models.seg_config import SegTrainConfig  # noqa: E402
+from vpr.models.seg_input import network_input  # noqa: E402
+from vpr.models.train_seg import train_segmenter  # noqa: E402
 from vpr.runtime.classes import CLASS_NAMES, NUM_CLASSES  # noqa: E402
 from vpr.runtime.embedder import METADATA_KEY, open_session  # noqa: E402
 from vpr.runtime.readers import open_dataset  # noqa: E402

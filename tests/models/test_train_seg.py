@@ -14,10 +14,11 @@ torch = pytest.importorskip("torch")
 import cv2  # noqa: E402
 
 from vpr.models.seg_checkpoint import CHECKPOINT_KIND, load_segmenter, save_segmenter, torch_predictor  # noqa: E402
+from vpr.models.seg_config import SegTrainConfig  # noqa: E402
 from vpr.models.seg_data import unit_name  # noqa: E402
 from vpr.models.seg_metrics import evaluate_segmenter  # noqa: E402
 from vpr.models.segnet import SegNet  # noqa: E402
-from vpr.models.train_seg import SegTrainConfig, main, train_segmenter  # noqa: E402
+from vpr.models.train_seg import main, train_segmenter  # noqa: E402
 from vpr.runtime.classes import CLASS_NAMES, NUM_CLASSES  # noqa: E402
 from vpr.runtime.readers import Dataset, open_dataset  # noqa: E402
 

@@ -662,11 +662,11 @@ def test_the_segmenter_runs_without_torch(tmp_path, without_torch):
 
 
 def test_the_training_sides_normalise_is_ours(tmp_path, rng):
-    """``vpr.models.train_seg.network_input`` and ``Segmenter.preprocess`` agree bit for bit on random frames."""
+    """``vpr.models.seg_input.network_input`` and ``Segmenter.preprocess`` agree bit for bit on random frames."""
     pytest.importorskip("torch")  # the training side imports it
     if not (REPO / "models" / "train_seg.py").is_file():
         pytest.skip("models/train_seg.py is not there yet")
-    from vpr.models.train_seg import network_input
+    from vpr.models.seg_input import network_input
 
     for channels in (("r", "g", "b"), ("r", "g", "b", "depth")):
         meta = our_metadata([ROAD, CAR, BUILDING], channels=channels)
