@@ -32,6 +32,7 @@ from vpr.baselines.protocol import (
     make_split,
 )
 from vpr.baselines.report import machine
+from vpr.models.pr_plot import plot_pr
 from vpr.runtime.metrics import PRCurve, evaluate_retrieval
 from vpr.runtime.readers import Dataset, open_dataset
 from vpr.runtime.readers.cli import comma_values
@@ -316,30 +317,6 @@ def method_result(
     }, curve
 
 
-def plot_setting(curves: dict[str, PRCurve], path: Path, title: str) -> Path:
-    """Every method's PR curve for one setting (the paper's Figures 6 and 7)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 4.2))
-    for name, c in curves.items():
-        ax.plot(c.recall, c.precision, label=f"{name} (AUC {c.auc:.2f})")
-    ax.set_xlabel("recall")
-    ax.set_ylabel("precision")
-    ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3)
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, metadata={"Software": None})
-    plt.close(fig)
-    return path
-
-
 def relative(path: Path, start: Path) -> str:
     """``path`` relative to ``start`` where it is below it, else absolute."""
     try:
@@ -363,7 +340,7 @@ def evaluate_settings(
         for name, m in methods.items():
             results[name], curves[name] = method_result(m, qdesc[name], qp, db_desc[name][0], dbp)
         title = f"queries {q} vs database {database}\n{q.kind(database)}, {len(frames)} queries"
-        fig = plot_setting(curves, opts.figures / f"{q.slug}.png", title)
+        fig = plot_pr(curves, opts.figures / f"{q.slug}.png", title)
         out.append(
             {
                 "queries": str(q),

@@ -16,7 +16,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from vpr.models.data import SplitConfig
-from vpr.models.evaluate import evaluate_checkpoint, plot_pr
+from vpr.models.evaluate import evaluate_checkpoint
+from vpr.models.pr_plot import plot_pr
 from vpr.models.train import TrainConfig, train
 
 SETTINGS = {

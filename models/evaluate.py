@@ -22,6 +22,7 @@ import torch
 from vpr.models.checkpoint import load_checkpoint
 from vpr.models.data import SETTINGS, GraphSplit, PaddedSet, SplitConfig
 from vpr.models.net import GraphVPRNet
+from vpr.models.pr_plot import plot_pr
 from vpr.models.train import EMBEDDINGS, batches, predict
 from vpr.runtime.graph_dataset import GraphDataset
 from vpr.runtime.metrics import PRCurve, evaluate_retrieval
@@ -71,28 +72,6 @@ def gsap_score_stats(net: GraphVPRNet, data: PaddedSet, batch_size: int = 256) -
             scores.append(pool.node_scores(state, a)[m > 0].numpy())
     v = np.concatenate(scores) if scores else np.zeros(1)
     return {"gsap_score_max": float(v.max()), "gsap_score_p99": float(np.percentile(v, 99))}
-
-
-def plot_pr(curves: dict[str, PRCurve], path: Path, title: str = "") -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(4.5, 4))
-    for name, c in curves.items():
-        ax.plot(c.recall, c.precision, label=f"{name} (AUC {c.auc:.2f})")
-    ax.set_xlabel("recall")
-    ax.set_ylabel("precision")
-    ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1.02)
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8, loc="lower left")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100, metadata={"Software": None})
-    plt.close(fig)
-    return path
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -109,12 +109,18 @@ def test_paper_order_is_order_sensitive(make_batch, permute_nodes):
     assert not torch.allclose(pool(x, adj, b.mask), pool(b.x, b.adj, b.mask), atol=1e-4)
 
 
+def _strong_edges(scores: str, gain: float) -> GSAP:
+    """A seeded ``GSAP(5, 4, 20)`` with its edge-score weights multiplied by ``gain``: some edges dominate."""
+    torch.manual_seed(0)
+    pool = GSAP(5, 4, 20, scores=scores)
+    with torch.no_grad():
+        pool.edge.weight.mul_(gain)
+    return pool
+
+
 def test_bounded_scores_stay_below_one_raw_do_not(make_batch):
     b = make_batch(5, [20, 20], kmax=20, f=5, p_edge=0.8)
-    torch.manual_seed(0)
-    raw = GSAP(5, 4, 20, scores="raw")
-    with torch.no_grad():
-        raw.edge.weight.mul_(8.0)
+    raw = _strong_edges("raw", 8.0)
     bounded = GSAP(5, 4, 20, scores="bounded")
     bounded.load_state_dict(raw.state_dict())
     assert raw.node_scores(b.x, b.adj).max() > 10
@@ -124,10 +130,7 @@ def test_bounded_scores_stay_below_one_raw_do_not(make_batch):
 
 def test_bounded_scores_stay_finite_where_the_edge_exponential_overflows(make_batch):
     b = make_batch(6, [20, 12], kmax=20, f=5, p_edge=0.8)
-    torch.manual_seed(0)
-    pool = GSAP(5, 4, 20, scores="bounded")
-    with torch.no_grad():
-        pool.edge.weight.mul_(1e3)
+    pool = _strong_edges("bounded", 1e3)
     assert pool._alpha(b.x).max() > 89  # float32 exp overflows there: inf, and 0 * inf = NaN off the edges
     assert torch.isfinite(pool.raw_scores(b.x, b.adj)).all()
     s = pool.node_scores(b.x, b.adj)
