@@ -33,7 +33,7 @@ from vpr.baselines.protocol import (
 )
 from vpr.baselines.report import machine
 from vpr.models.pr_plot import plot_pr
-from vpr.runtime.metrics import PRCurve, evaluate_retrieval
+from vpr.runtime.metrics import PRCurve, evaluate_retrieval, top_k_scores
 from vpr.runtime.readers import Dataset, open_dataset
 from vpr.runtime.readers.cli import comma_values
 
@@ -278,9 +278,7 @@ def search_ms(method: ImageDescriptor, query: np.ndarray, db: np.ndarray, k: int
     times = []
     for q in query:
         t0 = time.perf_counter()
-        s = index.scores(q[None])[0]
-        top = np.argpartition(-s, k - 1)[:k]
-        top[np.argsort(-s[top], kind="stable")]
+        top_k_scores(index.scores(q[None]), k)
         times.append(1e3 * (time.perf_counter() - t0))
     return np.array(times)
 

@@ -30,13 +30,18 @@ def top_k(query: np.ndarray, db: np.ndarray, k: int) -> tuple[np.ndarray, np.nda
         raise ValueError(f"query {query.shape} and database {db.shape} must be (N, D) with the same D")
     if len(db) == 0:
         raise ValueError("the database is empty")
-    sims = query @ db.T
-    k = min(k, len(db))
-    idx = np.argpartition(-sims, k - 1, axis=1)[:, :k]
-    part = np.take_along_axis(sims, idx, axis=1)
-    order = np.lexsort((idx, -part), axis=1)  # by similarity, ties by index: deterministic
+    return top_k_scores(query @ db.T, k)
+
+
+def top_k_scores(scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices [Q, k] of each row's k highest ``scores`` [Q, N] (k clipped to N), best first and ties by
+    index (deterministic), and those scores."""
+    k = min(k, scores.shape[1])
+    idx = np.argpartition(-scores, k - 1, axis=1)[:, :k]
+    part = np.take_along_axis(scores, idx, axis=1)
+    order = np.lexsort((idx, -part), axis=1)
     idx = np.take_along_axis(idx, order, axis=1)
-    return idx, np.take_along_axis(sims, idx, axis=1)
+    return idx, np.take_along_axis(scores, idx, axis=1)
 
 
 def recall_at_k(
