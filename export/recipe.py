@@ -12,9 +12,8 @@ interrupted run resumes; ``--force`` redoes everything):
 2. ``train_default_segmenter``: the segmenter on every ``seg_every``-th frame of the training worlds
    (RGB-D input, its appearance augmentation), exported to ONNX; then ``finetune_default_segmenter``:
    that one fine-tuned (``seg_finetune``, on every ``seg_finetune_every``-th frame), the shipped one.
-3. ``build_training_graphs``: one graph file per training world, of the first segmenter's labels (the
-   labels of a segmenter like the runtime's; the fine-tuned one's are a little better, so the model
-   trains on somewhat noisier labels than it will see).
+3. ``build_training_graphs``: one graph file per training world, of the shipped (fine-tuned) segmenter's
+   labels, the labels the model will see at run time.
 4. ``train_default_model``: the graph model on all of them (places kept apart per world), exported
    with the real-graph parity check and the match-score calibration.
 5. ``calibrate_default``: the verified-match confidence (``vpr-calibrate``) on the calibration world.
@@ -79,7 +78,7 @@ class Recipe:
     seg_finetune_every: int = 4
     features: str = "full"
     train: TrainConfig = field(
-        default_factory=lambda: TrainConfig(epochs=20, patience=5, node_drop=0.1, scale_jitter=0.05, turn_deg=30.0)
+        default_factory=lambda: TrainConfig(epochs=30, patience=6, node_drop=0.1, scale_jitter=0.05, turn_deg=30.0)
     )
     workers: int | None = None  # processes for rendering and graphs (default: one per core)
 
@@ -204,8 +203,8 @@ def rebuild_defaults(
     tuned = step(
         "segmenter fine-tune", lambda: finetune_default_segmenter(recipe, worlds["train"], work, force, progress)
     )
+    seg = tuned or seg  # the shipped segmenter: the training graphs, calibration and the demo database use it
     graphs = step("graphs", lambda: build_training_graphs(recipe, worlds["train"], seg, work, force, progress))
-    seg = tuned or seg  # the shipped segmenter, which calibration and the demo database use
     model = step("model", lambda: train_default_model(recipe, graphs, work, force, progress))
     model = step(
         "calibration", lambda: calibrate_default(recipe, model, seg, worlds["calibration"][0], work, force, progress)

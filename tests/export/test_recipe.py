@@ -18,6 +18,7 @@ from vpr.sim.config import preset
 
 def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
     from vpr.runtime.embedder import Embedder
+    from vpr.runtime.graph_dataset import GraphDataset
     from vpr.runtime.placedb import PlaceDB
     from vpr.runtime.segmenter import Segmenter
 
@@ -56,6 +57,8 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
         "demo database",
     }
     assert seg.info.model_id == Segmenter(tmp_path / "work" / "segmenter-finetuned.onnx").info.model_id  # shipped
+    graphs = sorted((tmp_path / "work" / "graphs").glob("*.npz"))
+    assert graphs and all(GraphDataset.load(g).labels == f"segmenter {seg.info.model_id}" for g in graphs)
     assert [w["seed"] for w in log["recipe"]["train_worlds"]] == [61, 62]
     # A second run finds every step's output and redoes nothing.
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "work").glob("*.onnx")}
