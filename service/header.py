@@ -23,7 +23,6 @@ from vpr.service.schema import (
     Failure,
     Finite,
     Limits,
-    Positive,
     Rules,
     convert,
     must,
@@ -291,8 +290,19 @@ def _refuse_intrinsics(f: Failure) -> ProtocolError:
         error = number_error(v, f"'intrinsics' {name}")
         if error is not None:
             return error
-    i = f.path[0]
-    return ProtocolError(BAD_FIELD, f"'intrinsics' {_INTRINSICS[i]} must be > 0, got {float(value[i])!r}")
+    return ProtocolError(BAD_FIELD, f"'intrinsics' must be 4 finite numbers, got {describe(value)}")
+
+
+def _focal_lengths_positive(given: Mapping[str, Any], limits: Limits, context: Mapping[str, Any]) -> None:
+    """fx, fy > 0, checked in Python rather than by ``Meta(gt=0)``: msgspec tests ``gt=0`` on floats as
+    ``>=`` the smallest denormal, which a thread with denormals-are-zero (the one that created the first
+    onnxruntime session, ``vpr.runtime.onnx_model``) reads as ``>= 0``, and would let 0 through."""
+    value = given.get("intrinsics")
+    if value is None:
+        return
+    for name, v in zip(_INTRINSICS[:2], value[:2], strict=True):
+        if not float(v) > 0:
+            raise ProtocolError(BAD_FIELD, f"'intrinsics' {name} must be > 0, got {float(v)!r}")
 
 
 class FrameFields(Struct):
@@ -301,5 +311,6 @@ class FrameFields(Struct):
     rules: ClassVar[Rules] = Rules(
         refuse={"intrinsics": _refuse_intrinsics},
         missing={"intrinsics": says(BAD_FIELD, "a frame needs 'intrinsics': [fx, fy, cx, cy] in pixels")},
+        after={"intrinsics": _focal_lengths_positive},
     )
-    intrinsics: tuple[Positive, Positive, Finite, Finite]  # fx, fy, cx, cy in pixels
+    intrinsics: tuple[Finite, Finite, Finite, Finite]  # fx, fy (> 0: _focal_lengths_positive), cx, cy in pixels

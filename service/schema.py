@@ -31,7 +31,6 @@ INT64_MAX = 2**63 - 1
 INT64_MIN = -(2**63)
 DOUBLE_MAX = sys.float_info.max
 Finite = Annotated[float, Meta(ge=-DOUBLE_MAX, le=DOUBLE_MAX)]  # refuses NaN and infinities
-Positive = Annotated[float, Meta(gt=0, le=DOUBLE_MAX)]
 
 
 @dataclass(frozen=True)

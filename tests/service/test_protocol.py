@@ -1039,3 +1039,33 @@ def test_peek_header_reads_what_the_server_needs_and_never_raises():
         P.check_message_size([b"{}"] * 5)
     with pytest.raises(P.ProtocolError, match="the message is 11 bytes, the limit is 10"):
         P.check_message_size([b"x" * 6, memoryview(b"y" * 5)], P.Limits(max_message_bytes=10))
+
+
+def test_focal_lengths_are_refused_at_zero_on_a_thread_that_flushes_denormals(tmp_path):
+    """The first onnxruntime session sets denormals-are-zero on its thread (vpr.runtime.onnx_model), where
+    msgspec's ``gt=0`` on floats would let 0 through: fx and fy are checked in Python. Run in a fresh
+    interpreter so that the order of the tests does not decide which thread state this sees."""
+    code = r"""
+import json, sys
+from vpr.runtime import default_model_path
+from vpr.runtime.embedder import Embedder
+from vpr.service import protocol as P
+Embedder(default_model_path())  # the process's first session: flush-to-zero and denormals-are-zero here
+out = []
+for fx in (0.0, -0.0, 5e-324, -1.0):
+    header = {"v": 1, "op": "query", "id": "q", "intrinsics": [fx, 1.0, 1.0, 1.0], "arrays": []}
+    try:
+        P.decode_request([json.dumps(header).encode()])
+        out.append("accepted")
+    except P.ProtocolError as exc:
+        out.append(f"{exc.code}: {exc}")
+print(json.dumps(out))
+"""
+    import json
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    assert res.returncode == 0, res.stderr
+    replies = json.loads(res.stdout.strip().splitlines()[-1])
+    assert all("'intrinsics' fx must be > 0" in r for r in replies), replies
