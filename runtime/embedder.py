@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vpr.runtime.graph import GraphConfig, SceneGraph, feature_names
+from vpr.runtime.graph import GraphConfig, SceneGraph, feature_names, pad_batch
 from vpr.runtime.json_fields import check_format_fields
 from vpr.runtime.onnx_model import METADATA_KEY, InfoField, open_session, read_metadata
 
@@ -158,19 +158,16 @@ class Embedder:
 
     def pad(self, graphs: Sequence[SceneGraph]) -> dict[str, np.ndarray]:
         """The model inputs of ``graphs`` (``docs/graph-contract.md``), the largest ``kmax`` nodes of each."""
-        k, f = self.kmax, len(self.info.feature_names)
-        feats = np.zeros((len(graphs), k, f), np.float32)
-        mask = np.zeros((len(graphs), k), np.float32)
-        adj = np.zeros((len(graphs), k, k), np.float32)
         for b, g in enumerate(graphs):
             if not isinstance(g, SceneGraph):
                 raise ValueError(f"graph {b} is a {type(g).__name__}, not a SceneGraph")
-            cols = self.columns_for(g.config)
-            padded = g.to_padded(k)  # the contract's truncation and adjacency, with all the graph's columns
-            feats[b] = padded.features[:, cols]
-            mask[b] = padded.mask
-            adj[b] = padded.adjacency
-        return {"features": feats, "mask": mask, "adjacency": adj}
+        if not graphs:
+            return pad_batch([], self.kmax, range(len(self.info.feature_names)))
+        cols = [self.columns_for(g.config) for g in graphs]
+        if all(c == cols[0] for c in cols):  # the usual batch: one graph config, one column order
+            return pad_batch(graphs, self.kmax, cols[0])
+        parts = [pad_batch([g], self.kmax, c) for g, c in zip(graphs, cols, strict=True)]
+        return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
     def embed_padded(self, features: np.ndarray, mask: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
         """Embeddings [B, D] of already padded inputs."""
