@@ -44,8 +44,7 @@ from vpr.export.onnx_file import (
     write_metadata,
     written,
 )
-from vpr.models.checkpoint import checkpoint_format, read_checkpoint
-from vpr.models.seg_checkpoint import CHECKPOINT_KIND, load_segmenter
+from vpr.models.seg_checkpoint import load_segmenter
 from vpr.models.seg_input import network_input
 from vpr.models.segnet import SegNet
 from vpr.runtime.embedder import open_session
@@ -86,16 +85,6 @@ class SegExportReport:
         d["path"] = str(self.path)
         d["channels"] = list(self.channels)
         return d
-
-
-def is_segmenter_checkpoint(path: str | Path) -> bool:
-    """Whether ``path`` is a ``vpr-train-seg`` checkpoint (a dict whose ``format``, or in older files
-    ``kind``, is ``"segmenter"``, readable with ``weights_only=True``). ``False`` for a file torch cannot
-    read that way; ``FileNotFoundError`` for a missing one."""
-    try:
-        return checkpoint_format(read_checkpoint(path)) == CHECKPOINT_KIND
-    except ValueError:
-        return False
 
 
 def segmenter_id(state_dict: Mapping[str, torch.Tensor]) -> str:

@@ -18,11 +18,11 @@ pytest.importorskip("onnxscript")
 from vpr.export.segmenter import (  # noqa: E402
     SegExportConfig,
     export_segmenter,
-    is_segmenter_checkpoint,
     main,
     segmenter_id,
 )
-from vpr.models.seg_checkpoint import load_segmenter  # noqa: E402
+from vpr.models.checkpoint import checkpoint_format, read_checkpoint  # noqa: E402
+from vpr.models.seg_checkpoint import CHECKPOINT_KIND, load_segmenter  # noqa: E402
 from vpr.models.seg_config import SegTrainConfig  # noqa: E402
 from vpr.models.seg_input import network_input  # noqa: E402
 from vpr.models.train_seg import train_segmenter  # noqa: E402
@@ -116,8 +116,10 @@ def test_other_checkpoints_and_failed_checks_write_nothing(exported, tmp_path):
     torch.save({"format": "graphvpr-checkpoint", "format_version": 1, "state_dict": {}}, graph_ckpt)
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"not a checkpoint")
-    assert is_segmenter_checkpoint(ckpt_path) and not is_segmenter_checkpoint(graph_ckpt)
-    assert not is_segmenter_checkpoint(garbage)
+    assert checkpoint_format(read_checkpoint(ckpt_path)) == CHECKPOINT_KIND  # what vpr-export dispatches on
+    assert checkpoint_format(read_checkpoint(graph_ckpt)) != CHECKPOINT_KIND
+    with pytest.raises(ValueError):
+        read_checkpoint(garbage)
     with pytest.raises(ValueError, match=r"garbage\.pt is not a segmenter checkpoint"):
         export_segmenter(garbage, tmp_path / "a.onnx")
     with pytest.raises(ValueError, match="is not a segmenter checkpoint \\(kind 'graphvpr-checkpoint'"):
