@@ -393,7 +393,11 @@ def test_the_client_backs_off_and_retries_a_busy_reply(tiny_model, tmp_path):
         _send(a, "ping", "holds the worker")
         _send(a, "ping", "holds the queue")
         assert _wait_for(lambda: gate.calls == 1)
-        threading.Timer(0.25, gate.open).start()
+        # The queue moves once the client has been answered busy (not after a fixed delay, which a loaded
+        # machine can outlast before the client's first request arrives).
+        threading.Thread(
+            target=lambda: _wait_for(lambda: srv.service._counts["info:busy"] >= 1) and gate.open(), daemon=True
+        ).start()
         with Client(srv.endpoint, timeout_ms=5000, retries=5) as c:
             assert c.info()["db_size"] == 0  # busy at first, served once the queue moved
         assert srv.service._counts["info:busy"] >= 1 and srv.service._counts["info:ok"] == 1
