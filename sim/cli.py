@@ -47,7 +47,8 @@ def _generate_parser() -> argparse.ArgumentParser:
         default="tiny",
         help="size of the dataset: tiny (seconds, for tests), small (~3,200 frames), "
         "revisits (small's 40 places, ~9,600 frames: dawn, day, night, fog, and dawn again from turned cameras "
-        "and in the next lane), paper (~10,000 frames, 100 places, like the paper's Table 1)",
+        "and in the next lane), paper (~10,000 frames, 100 places, like the paper's Table 1), airsim (10,000 "
+        "frames: the paper's AirSim setting, a car's forward and a UAV's downward camera, 100 places, day)",
     )
     p.add_argument("--seed", type=int, default=0, help="world and sensor seed; the same seed writes the same bytes")
     p.add_argument("--out", type=Path, required=True, help="output folder (empty, new, or an earlier vpr-sim dataset)")

@@ -313,6 +313,31 @@ PRESETS: dict[str, SimConfig] = {
         conditions=("dawn", "day", "night", "fog"),
         seasons=("spring", "summer", "autumn", "winter"),
     ),
+    # The paper's AirSim setting (its section 4.1.1, Table 1): a forward camera on a car and a downward
+    # camera on a UAV flying the same route straight above it, so a route position has one place label
+    # for both views ("ignoring the offset in z"). One condition, day: the AirSim dataset has a single
+    # daylight appearance (the paper varies appearance only on SYNTHIA), summer foliage. 100 places of
+    # 10 m, 50 frames per place and view (frame_step 0.2 m): 5,000 frames a view, 10,000 in all.
+    # Altitude 40 m: the paper gives no figure. The UAV must fly clear of the roofs (buildings are at
+    # most 30 m tall, 30.55 m with kerb and cornice: 40 m leaves 9.5 m) and see the street within the
+    # 50 m depth range (the road lies 40 m below, its noise sigma 0.8 m, so 50 m is 12 sigma away). The
+    # 90-degree lens then sees 80 m across the route and 60 m along it, so a place's 10 m stays in view
+    # in each of its frames. Pinned here, not inherited, so a change of the default leaves it.
+    # Labels: the downward view sees no sky; it sees road, terrain, building, vegetation, car, hedge,
+    # wall, fence, bench and traffic_sign, all classes the AirSim reader's mapping of X-View's table
+    # (AIRSIM_TO_OURS) produces, and also sidewalk (about 11% of its pixels), lane_marking (1%), pole,
+    # pedestrian and traffic_light (under 0.5% together), which that mapping never produces: X-View's
+    # table has no such classes. The forward view sees these too (and sky). Every label is one of our
+    # class table's; fold those five (into road or void, say) to match the real AirSim's class set.
+    "airsim": SimConfig(
+        preset="airsim",
+        num_places=100,
+        frame_step=0.2,
+        conditions=("day",),
+        seasons=("summer",),
+        cameras=("forward", "down"),
+        camera=CameraConfig(down_altitude=40.0),
+    ),
 }
 
 
