@@ -52,7 +52,8 @@ class GSAP(nn.Module):
         scores: ``"bounded"`` or ``"raw"``.
 
     Shapes:
-        x: [B, kmax, n], adj: [B, kmax, kmax], mask: [B, kmax] -> [B, kmax * p]
+        x: [B, K, n], adj: [B, K, K], mask: [B, K] -> [B, kmax * p], for any ``K <= kmax`` (a batch
+        padded to its largest graph gives the same result as one padded to ``kmax``)
     """
 
     def __init__(
@@ -120,11 +121,19 @@ class GSAP(nn.Module):
             second = torch.sort(key.gather(1, first), dim=1, descending=True, stable=True).indices
         return first.gather(1, second)
 
-    def forward(self, x: torch.Tensor, adj: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def sequence(self, x: torch.Tensor, adj: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The GRU's input before its zero padding to ``kmax`` (eqs. 6-7): every node scaled by its
+        score, in score order (``order="score"``) or as listed: [B, K, n]."""
         raw = self.raw_scores(x, adj) * mask
         xs = x * self.bound(raw).unsqueeze(-1)  # eq. (6); padding rows stay 0
         if self.order == "score":
             order = self.sort_order(x, raw, mask)
             xs = xs.gather(1, order.unsqueeze(-1).expand_as(xs))
+        return xs
+
+    def forward(self, x: torch.Tensor, adj: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        xs = self.sequence(x, adj, mask)
+        if xs.shape[1] < self.kmax:  # a batch padded to fewer than kmax nodes: the rest are zero rows
+            xs = F.pad(xs, (0, 0, 0, self.kmax - xs.shape[1]))
         out, _ = self.gru(xs)  # eq. (8): every step's output kept
         return out.reshape(out.shape[0], -1)  # eq. (9)

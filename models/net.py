@@ -10,7 +10,8 @@ then an MLP classifier (log-softmax) and a compact L2-normalised embedding head.
     \mathbf{e} = W \mathbf{x}_{gd} / \lVert W \mathbf{x}_{gd} \rVert
 
 Inputs are the padded dense form of ``docs/graph-contract.md``: ``features [B, kmax, F]``,
-``mask [B, kmax]``, ``adjacency [B, kmax, kmax]``.
+``mask [B, kmax]``, ``adjacency [B, kmax, kmax]``; training and evaluation may pad a batch to its largest
+graph instead (``K <= kmax`` nodes), which gives the same outputs.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from vpr.models.gin import DenseGINConv
 from vpr.models.gsap import GSAP, ORDERS, SCORES
 from vpr.models.norm import MaskedBatchNorm
 from vpr.models.pooling import POOLINGS, AddPool, MaxPool, MeanPool, Set2SetPool
+from vpr.models.stacked_gru import stacked_gru
 
 
 @dataclass(frozen=True)
@@ -91,6 +93,11 @@ class GraphVPRNet(nn.Module):
     def descriptor(self, features: torch.Tensor, mask: torch.Tensor, adjacency: torch.Tensor) -> torch.Tensor:
         """The paper's graph global descriptor x_gd (eq. 10): [B, sum of pooled sizes]."""
         states = self.node_states(features, mask, adjacency)
+        if self.config.pooling == "gsap" and not torch.onnx.is_in_onnx_export():
+            # the three GRUs side by side (models/stacked_gru.py): the same numbers as each pool's own
+            # forward, which the ONNX export keeps (a parity test compares them)
+            seqs = [pool.sequence(x, adjacency, mask) for x, pool in zip(states, self.pools, strict=True)]
+            return stacked_gru([pool.gru for pool in self.pools], seqs, self.config.kmax)
         return torch.cat([pool(x, adjacency, mask) for x, pool in zip(states, self.pools, strict=True)], dim=-1)
 
     def forward(

@@ -5,14 +5,16 @@
     \\quad \\mu, \\sigma^2 \\text{ over the real nodes of the batch only}
 
 A plain ``BatchNorm1d`` over padded rows gets the statistics wrong in proportion to the fill (with 49%
-real rows its mean is 0.49 of the true one), so padding is excluded; equal to ``BatchNorm1d`` on the
-stacked real nodes (what PyTorch Geometric does).
+real rows its mean is 0.49 of the true one), so padding is excluded: in training the real nodes are
+stacked and go through ``F.batch_norm`` (what ``BatchNorm1d`` and PyTorch Geometric do, one fused kernel
+each way), whatever the padded rows hold; the output's padded rows are zero.
 """
 
 from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 
 class MaskedBatchNorm(nn.Module):
@@ -34,13 +36,23 @@ class MaskedBatchNorm(nn.Module):
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         m = mask.unsqueeze(-1)
-        if self.training and (n := m.sum()) >= 2:  # BatchNorm1d refuses one value per channel too
-            mean = (x * m).sum(dim=(0, 1)) / n
-            var = (((x - mean) * m) ** 2).sum(dim=(0, 1)) / n
-            with torch.no_grad():
-                self.running_mean.lerp_(mean, self.momentum)
-                self.running_var.lerp_(var * n / (n - 1), self.momentum)
-            return ((x - mean) / torch.sqrt(var + self.eps) * self.weight + self.bias) * m
+        if self.training:
+            rows = torch.nonzero(mask.reshape(-1) > 0).squeeze(1)
+            if len(rows) >= 2:  # BatchNorm1d refuses one value per channel too
+                # the real rows through PyTorch's own batch norm (one fused kernel each way, and the
+                # running statistics updated as BatchNorm1d does), then back in their places
+                flat = x.reshape(-1, x.shape[-1])
+                y = F.batch_norm(
+                    flat.index_select(0, rows),
+                    self.running_mean,
+                    self.running_var,
+                    self.weight,
+                    self.bias,
+                    training=True,
+                    momentum=self.momentum,
+                    eps=self.eps,
+                )
+                return torch.zeros_like(flat).index_copy(0, rows, y).view_as(x)
         # the running statistics as one scale and one shift, which the ONNX exporter folds to constants
         scale = self.weight / torch.sqrt(self.running_var + self.eps)
         return (x * scale + (self.bias - self.running_mean * scale)) * m

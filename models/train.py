@@ -71,6 +71,12 @@ class TrainConfig:
     gru_size: int = 32
     embedding_dim: int = 256
     batch_size: int = field(default=32, metadata=option(help="graphs per batch"))
+    bucket: int = field(
+        default=1,
+        metadata=option(
+            help="batches of similar node counts: each run of this many batches is sorted by size (1: plain shuffle)"
+        ),
+    )
     epochs: int = field(default=100, metadata=option(help="at most this many epochs"))
     patience: int = field(default=15, metadata=option(help="stop after this many epochs without a better val"))
     #: weight of the normalised-softmax term on the embedding
@@ -110,6 +116,7 @@ class TrainConfig:
 #: The valid ranges ``TrainConfig`` checks, and how its errors name them.
 _LIMITS: dict[str, tuple[Callable[[float], bool], str]] = {
     "epochs": (lambda v: v >= 1, "a number of passes (at least 1)"),
+    "bucket": (lambda v: v >= 1, "a number of batches (at least 1)"),
     "node_drop": (lambda v: 0.0 <= v < 1.0, "a probability below 1"),
     "scale_jitter": (lambda v: v >= 0.0, "a deviation (>= 0)"),
     "turn_deg": (lambda v: 0.0 <= v < 90.0, "an angle from 0 to below 90 degrees"),
@@ -149,18 +156,48 @@ def augment(
     return x, m, a
 
 
-def batches(data: PaddedSet, size: int, rng: np.random.Generator | None = None):
-    """The set as torch batches ``(features, mask, adjacency, target)`` of ``size`` graphs, shuffled with
-    ``rng`` (in order without): the runtime's padded inputs (``pad_batch``) as tensors."""
-    order = rng.permutation(len(data)) if rng is not None else np.arange(len(data))
-    for s in range(0, len(order), size):
-        i = order[s : s + size]
-        yield (
-            torch.from_numpy(data.features[i]),
-            torch.from_numpy(data.mask[i]),
-            torch.from_numpy(data.adjacency[i].astype(np.float32)),
-            torch.from_numpy(data.target[i]),
+def batch_indices(
+    nodes: np.ndarray, size: int, rng: np.random.Generator | None = None, bucket: int = 1
+) -> list[np.ndarray]:
+    """The graphs of each batch of ``size``, shuffled with ``rng`` (in order without).
+
+    With ``bucket > 1`` the batches hold graphs of similar node counts (``nodes``), so that less of each
+    batch is padding: every run of ``bucket * size`` shuffled graphs is sorted by node count (ties in
+    shuffled order) and cut into batches, and the batches are shuffled again (in order without ``rng``).
+    ``bucket=1`` gives the plain shuffled batches.
+    """
+    order = rng.permutation(len(nodes)) if rng is not None else np.arange(len(nodes))
+    run = size * max(bucket, 1)
+    if bucket > 1:
+        order = np.concatenate(
+            [r[np.argsort(nodes[r], kind="stable")] for r in np.split(order, range(run, len(order), run))]
         )
+    cuts = np.split(order, range(size, len(order), size))
+    if bucket > 1 and rng is not None:
+        cuts = [cuts[j] for j in rng.permutation(len(cuts))]
+    return [c for c in cuts if len(c)]
+
+
+def batch_tensors(data: PaddedSet, i: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The graphs ``i`` of the set as torch tensors ``(features, mask, adjacency, target)``, padded to
+    the batch's largest graph rather than ``kmax`` (the nodes past it are padding in every graph of the
+    batch; the network gives the same outputs, ``models/net.py``)."""
+    used = np.flatnonzero(data.mask[i].any(axis=0))
+    k = int(used[-1]) + 1 if len(used) else 1
+    return (
+        torch.from_numpy(np.ascontiguousarray(data.features[i, :k])),
+        torch.from_numpy(np.ascontiguousarray(data.mask[i, :k])),
+        torch.from_numpy(data.adjacency[i, :k, :k].astype(np.float32)),
+        torch.from_numpy(data.target[i]),
+    )
+
+
+def batches(data: PaddedSet, size: int, rng: np.random.Generator | None = None, bucket: int = 1):
+    """The set as torch batches ``(features, mask, adjacency, target)`` (``batch_tensors``) of ``size``
+    graphs, shuffled with ``rng`` and bucketed by node count (``batch_indices``): the runtime's padded
+    inputs (``pad_batch``) as tensors, each batch cut to its largest graph."""
+    for i in batch_indices(data.mask.sum(axis=1), size, rng, bucket):
+        yield batch_tensors(data, i)
 
 
 #: What retrieval compares: the compact L2-normalised head (``embedding_dim``), or the paper's full
@@ -178,13 +215,19 @@ def predict(
         raise ValueError(f"unknown embedding {embedding!r}; valid: {', '.join(EMBEDDINGS)}")
     net.eval()
     embs, logps = [], []
-    for x, m, a, _ in batches(data, batch_size):
+    # batches of similar sizes (every graph is embedded alone in eval mode), put back in order after
+    parts = batch_indices(data.mask.sum(axis=1), batch_size, bucket=len(data))
+    for i in parts:
+        x, m, a, _ = batch_tensors(data, i)
         e, lp = net(x, m, a)
         if embedding == "x_gd":
             e = F.normalize(net.descriptor(x, m, a), dim=-1)
         embs.append(e.numpy())
         logps.append(lp.numpy())
-    return np.concatenate(embs), np.concatenate(logps)
+    if not parts:
+        return np.zeros((0, net.config.embedding_dim), np.float32), np.zeros((0, net.config.num_classes), np.float32)
+    inverse = np.argsort(np.concatenate(parts))
+    return np.concatenate(embs)[inverse], np.concatenate(logps)[inverse]
 
 
 def train(
@@ -257,14 +300,16 @@ def fit(
     metric = [i for i, n in enumerate(names) if n in METRIC_COLUMNS]
     turn = TurnColumns.of(names)
     proxies = torch.nn.Parameter(torch.randn(net.config.num_classes, cfg.embedding_dim) * 0.1)
-    opt = torch.optim.Adam([*net.parameters(), proxies], lr=cfg.lr, weight_decay=cfg.weight_decay)
+    # fused: one kernel for every tensor's update (the default on a CPU loops over the ~60 tensors, and
+    # took a third of a GSAP step; bench/training_speed.md)
+    opt = torch.optim.Adam([*net.parameters(), proxies], lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     history: list[dict[str, float]] = []
     best, best_state, best_epoch = -1.0, None, 0
     bar = tqdm(range(cfg.epochs), desc="training", unit="epoch", disable=not progress)
     for epoch in bar:
         net.train()
         total, count = 0.0, 0
-        for x, m, a, y in batches(sets["train"], cfg.batch_size, rng):
+        for x, m, a, y in batches(sets["train"], cfg.batch_size, rng, cfg.bucket):
             if len(y) < 2:  # BatchNorm needs two graphs' worth of statistics
                 continue
             emb, logp = net(*augment(x, m, a, cfg, metric, gen, turn))

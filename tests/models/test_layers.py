@@ -38,17 +38,27 @@ def test_masked_batchnorm_is_batchnorm_over_real_nodes(batch):
         ours.bias.uniform_(-1, 1)
         ref.weight.copy_(ours.weight)
         ref.bias.copy_(ours.bias)
-    x = batch.x * 3.0 + 1.5  # statistics far from the defaults
-    out = ours(x * batch.mask.unsqueeze(-1), batch.mask)
-    torch.testing.assert_close(_real(out, batch.sizes), ref(_real(x, batch.sizes)), rtol=1e-5, atol=1e-5)
+    x = (batch.x * 3.0 + 1.5).requires_grad_()  # statistics far from the defaults
+    out = ours(x, batch.mask)  # padding rows of x are not zero here: they must not count
+    x_real = _real(x, batch.sizes).detach().requires_grad_()
+    want = ref(x_real)
+    torch.testing.assert_close(_real(out, batch.sizes), want, rtol=1e-5, atol=1e-5)
+    w = torch.randn_like(want)  # and the gradients of a loss on the real rows
+    (_real(out, batch.sizes) * w).sum().backward()
+    (want * w).sum().backward()
+    torch.testing.assert_close(_real(x.grad, batch.sizes), x_real.grad, rtol=1e-4, atol=1e-5)
+    assert not x.grad[batch.mask == 0].any()
+    torch.testing.assert_close(ours.weight.grad, ref.weight.grad, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(ours.bias.grad, ref.bias.grad, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(ours.running_mean, ref.running_mean)
     torch.testing.assert_close(ours.running_var, ref.running_var)
     assert not out[batch.mask == 0].any()
     ours.eval()
     ref.eval()
-    torch.testing.assert_close(
-        _real(ours(x, batch.mask), batch.sizes), ref(_real(x, batch.sizes)), rtol=1e-5, atol=1e-5
-    )
+    with torch.no_grad():
+        torch.testing.assert_close(
+            _real(ours(x, batch.mask), batch.sizes), ref(_real(x, batch.sizes)), rtol=1e-5, atol=1e-5
+        )
 
 
 @pytest.mark.parametrize(

@@ -38,3 +38,46 @@ def test_the_paper_order_gsap_is_not_invariant(make_batch, permute_nodes):
 def test_bad_config_names_the_valid_values():
     with pytest.raises(ValueError, match="valid: gsap, add, mean, max, set2set"):
         ModelConfig(in_channels=3, num_classes=2, pooling="sort")
+
+
+def _loss_and_grads(net, x, mask, adj):
+    """A training step's loss (both heads), and the gradients of every weight and of the features."""
+    x = x.clone().requires_grad_()
+    emb, logp = net(x, mask, adj)
+    loss = (emb * torch.linspace(-1, 1, emb.shape[1])).sum() + logp[:, 0].sum()
+    net.zero_grad()
+    loss.backward()
+    return emb.detach(), logp.detach(), [p.grad.clone() for p in net.parameters()], x.grad
+
+
+def test_the_stacked_gsap_grus_train_as_each_pool_alone(make_batch, monkeypatch):
+    """Training runs GSAP's three GRUs side by side (models/stacked_gru.py), the export each pool's own
+    forward: the same outputs and gradients."""
+    b = make_batch(9, [4, 11, 16, 0, 2, 9], kmax=16, f=9, p_edge=0.4)
+    torch.manual_seed(0)
+    net = GraphVPRNet(ModelConfig(in_channels=9, num_classes=4, kmax=16, hidden=16, gru_size=4, dropout=0.0)).train()
+    stacked = _loss_and_grads(net, b.x, b.mask, b.adj)
+    monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)  # the path the export traces
+    alone = _loss_and_grads(net, b.x, b.mask, b.adj)
+    for got, want in zip(stacked[:2], alone[:2], strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    for got, want in zip(stacked[2] + [stacked[3]], alone[2] + [alone[3]], strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("pooling", ["gsap", "add", "mean", "max", "set2set"])
+def test_a_batch_cut_to_its_largest_graph_gives_the_same_outputs(make_batch, pooling):
+    """Training and evaluation pad each batch to its largest graph (models/train.py, ``batch_tensors``),
+    the exported model to kmax: the outputs and gradients agree."""
+    b = make_batch(10, [4, 11, 3, 0, 2], kmax=20, f=9)
+    torch.manual_seed(0)
+    cfg = ModelConfig(in_channels=9, num_classes=4, kmax=20, hidden=16, gru_size=4, pooling=pooling, dropout=0.0)
+    net = GraphVPRNet(cfg).train()
+    full = _loss_and_grads(net, b.x, b.mask, b.adj)
+    cut = _loss_and_grads(net, b.x[:, :11], b.mask[:, :11], b.adj[:, :11, :11])
+    for got, want in zip(cut[:2], full[:2], strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    for got, want in zip(cut[2], full[2], strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(cut[3], full[3][:, :11], rtol=1e-4, atol=1e-5)
+    assert not full[3][:, 11:].any()  # nothing flows to the padding that was cut

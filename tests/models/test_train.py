@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from torch.nn import functional as F
 
 from vpr.models.data import SplitConfig, split
 from vpr.models.train import TrainConfig, augment, main, train
@@ -228,11 +229,58 @@ def test_training_pads_the_graphs_exactly_as_the_runtime_does(tmp_path):
     assert graphs[1].num_nodes == 0 and max(g.num_nodes for g in graphs) > kmax  # padding and truncation
     for features in ("full", "semantic", "geometric"):  # all of the file's columns, or some of them
         columns, names = feature_columns(gd.config, features)
-        got = list(zip(*batches(pad(gd, np.arange(len(gd)), kmax, columns, {}), 3), strict=True))
-        x, m, a = (torch.cat(t).numpy() for t in got[:3])
+        # each batch is cut to its largest graph: padded back to kmax with zeros, it is the runtime's input
+        xs, ms, adjs, cuts = [], [], [], []
+        for xb, mb, ab, _ in batches(pad(gd, np.arange(len(gd)), kmax, columns, {}), 1):
+            more = kmax - xb.shape[1]
+            xs.append(F.pad(xb, (0, 0, 0, more)))
+            ms.append(F.pad(mb, (0, more)))
+            adjs.append(F.pad(ab, (0, more, 0, more)))
+            cuts.append(xb.shape[1])
+        x, m, a = (torch.cat(t).numpy() for t in (xs, ms, adjs))
         # the runtime: each graph's padded form, the model's columns picked by name (as the Embedder does)
         padded = [g.to_padded(kmax) for g in graphs]
         pick = [feature_names(config).index(n) for n in names]
         for mine, theirs in ((x, [p.features[:, pick] for p in padded]), (m, [p.mask for p in padded])):
             assert mine.dtype == np.float32 and np.array_equal(mine, np.stack(theirs))
         assert a.dtype == np.float32 and np.array_equal(a, np.stack([p.adjacency for p in padded]))
+        assert min(cuts) < kmax  # some batch was cut
+
+
+def test_batches_hold_every_graph_once_and_buckets_hold_similar_sizes():
+    from vpr.models.train import batch_indices
+
+    nodes = np.random.default_rng(0).integers(1, 80, 1000)
+    plain = batch_indices(nodes, 32, np.random.default_rng(5))
+    assert np.array_equal(np.concatenate(plain), np.random.default_rng(5).permutation(1000))  # as before
+    bucketed = batch_indices(nodes, 32, np.random.default_rng(5), bucket=8)
+    assert sorted(np.concatenate(bucketed).tolist()) == list(range(1000))
+    assert [len(b) for b in bucketed].count(32) == len(bucketed) - 1  # one short batch, as without buckets
+
+    def padding(cuts):  # padded node slots when each batch is cut to its largest graph
+        return sum(int(nodes[c].max()) * len(c) - int(nodes[c].sum()) for c in cuts)
+
+    assert padding(bucketed) < 0.3 * padding(plain)
+    again = batch_indices(nodes, 32, np.random.default_rng(5), bucket=8)
+    assert all(np.array_equal(p, q) for p, q in zip(bucketed, again, strict=True))  # seeded
+    in_order = batch_indices(nodes, 32, bucket=1000)
+    assert np.array_equal(np.concatenate(in_order), np.argsort(nodes, kind="stable"))
+
+
+def test_predict_returns_each_graph_in_its_own_row(tiny_dense_graphs):
+    """``predict`` embeds batches of similar sizes: its rows still follow the set's order."""
+    from vpr.models.data import GraphSplit
+    from vpr.models.net import GraphVPRNet, ModelConfig
+    from vpr.models.train import predict
+
+    gd = GraphDataset.load(tiny_dense_graphs)
+    data = GraphSplit.of(gd, SplitConfig(), "full", 50)
+    padded = data.pad(np.arange(len(gd)))
+    assert len(set(padded.mask.sum(axis=1).tolist())) > 3  # graphs of several sizes, so batches reorder them
+    torch.manual_seed(0)
+    net = GraphVPRNet(ModelConfig(in_channels=len(data.columns), num_classes=3, kmax=50, hidden=8, gru_size=2))
+    emb, logp = predict(net, padded, batch_size=4)
+    for i in range(len(gd)):
+        one, one_logp = predict(net, data.pad(np.array([i])))
+        np.testing.assert_allclose(emb[i], one[0], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(logp[i], one_logp[0], rtol=1e-4, atol=1e-5)

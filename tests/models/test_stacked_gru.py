@@ -1,0 +1,57 @@
+"""``stacked_gru`` against ``torch.nn.GRU`` itself: outputs and every gradient, with and without padding."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.nn import functional as F
+
+from vpr.models.stacked_gru import stacked_gru
+
+
+def _reference(grus, xs, steps):
+    """The slow reference: each GRU alone over its zero-padded sequence."""
+    outs = [
+        g(F.pad(x, (0, 0, 0, steps - x.shape[1])))[0].reshape(x.shape[0], -1) for g, x in zip(grus, xs, strict=True)
+    ]
+    return torch.cat(outs, dim=-1)
+
+
+@pytest.mark.parametrize(("pools", "length", "steps"), [(3, 7, 10), (3, 10, 10), (1, 4, 9), (2, 1, 5)])
+def test_outputs_and_gradients_are_nn_grus(pools, length, steps):
+    torch.manual_seed(pools * 100 + length)
+    grus = [torch.nn.GRU(5, 4, batch_first=True) for _ in range(pools)]
+    xs = [torch.randn(6, length, 5, requires_grad=True) for _ in range(pools)]
+    weights = torch.randn(6, pools * steps * 4)  # a loss that reads every output
+    params = [p for g in grus for p in g.parameters()]
+
+    def grads(out):
+        return torch.autograd.grad((out * weights).sum(), xs + params)
+
+    ref, got = _reference(grus, xs, steps), stacked_gru(grus, xs, steps)
+    assert got.shape == (6, pools * steps * 4)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+    for r, g in zip(grads(ref), grads(got), strict=True):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
+
+
+def test_without_gradients_it_gives_the_same_outputs():
+    torch.manual_seed(1)
+    grus = [torch.nn.GRU(3, 2, batch_first=True) for _ in range(3)]
+    xs = [torch.randn(4, 5, 3) for _ in range(3)]
+    with torch.no_grad():
+        torch.testing.assert_close(stacked_gru(grus, xs, 8), _reference(grus, xs, 8), rtol=1e-5, atol=1e-6)
+
+
+def test_bad_arguments_are_named():
+    grus = [torch.nn.GRU(3, 2, batch_first=True), torch.nn.GRU(3, 4, batch_first=True)]
+    with pytest.raises(ValueError, match="one input and hidden size"):
+        stacked_gru(grus, [torch.zeros(1, 2, 3)] * 2, 4)
+    with pytest.raises(ValueError, match="batch-first"):
+        stacked_gru([torch.nn.GRU(3, 2)], [torch.zeros(1, 2, 3)], 4)
+    with pytest.raises(ValueError, match="of one shape"):
+        stacked_gru(grus[:1] * 2, [torch.zeros(1, 2, 3), torch.zeros(1, 3, 3)], 4)
+    with pytest.raises(ValueError, match="longer than the 4"):
+        stacked_gru(grus[:1], [torch.zeros(1, 5, 3)], 4)
+    with pytest.raises(ValueError, match="1 GRUs but 2 sequences"):
+        stacked_gru(grus[:1], [torch.zeros(1, 2, 3)] * 2, 4)
