@@ -48,3 +48,23 @@ def publish(text: str, out: Path | None = None, doc: object = None, indent: int 
         if doc is not None:
             out.with_suffix(".json").write_text(json.dumps(doc, indent=indent))
     print(text)
+
+
+def plot_per_epoch(curves: dict[str, list[float]], path: Path, ylabel: str) -> Path:
+    """One line per name of a value per epoch (epochs from 1), as a PNG at ``path``; returns ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, values in curves.items():
+        ax.plot(range(1, len(values) + 1), values, label=name)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(ylabel)
+    if curves:
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100, metadata={"Software": None})
+    plt.close(fig)
+    return path

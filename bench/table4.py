@@ -23,6 +23,20 @@ held out of training, their other drives searched against their reference drive;
 with the compact 256-d embedding and with the paper's full descriptor x_gd. Two runs go at a time, one
 thread each. A run already in ``OUT-runs/`` with the same configuration is read, not trained again.
 Writes ``OUT.md`` and ``OUT.json`` after every run.
+
+The paper's own protocol (its section 5.1, AirSim: forward car camera and downward UAV camera, one
+condition, the mixed set cut 6:2:2, 10 seeds) with ``--search``: every row first trains seed 0 with
+each learning rate and hidden size of Table 2's ranges and keeps the pair with the best validation
+accuracy, then trains its seeds with that pair; runs go on until early stopping (``--patience``
+epochs without a better validation accuracy; a run that reaches ``--epochs`` first is counted as not
+converged). The table then has the chosen pair, the converged runs and the paper's figure per row, and
+``OUT-figure8.png`` draws the training accuracy per epoch of every pooling (seed 0), as the paper's
+Figure 8:
+
+    .venv/bin/vpr-sim --preset airsim --out data/airsim
+    .venv/bin/vpr-graphs data/airsim --out data/airsim-graphs.npz
+    .venv/bin/python bench/table4.py data/airsim-graphs.npz --search --epochs 100 --patience 15 \
+        --rows gsap,add,mean,max,set2set,"gsap semantic","gsap geometric",gsap-paper --out bench/table4_airsim
 """
 
 from __future__ import annotations
@@ -35,6 +49,7 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
+from vpr.baselines.report import plot_per_epoch
 from vpr.runtime.readers.cli import comma_values
 
 ROWS = {
@@ -49,6 +64,22 @@ ROWS = {
     "gsap raw scores": {"pooling": "gsap", "gsap_scores": "raw"},
     "gsap nll only": {"pooling": "gsap", "metric_weight": 0.0},
 }
+
+
+#: The paper's Table 4 (AirSim test accuracy %, mean of 10 seeds): GDP, GMP, GAP are global add, max and
+#: average pooling; "semantic and geometric based" is GSAP with the full features.
+PAPER = {
+    "gsap": 93.575,
+    "add": 91.485,
+    "max": 91.315,
+    "mean": 90.270,
+    "set2set": 88.570,
+    "gsap semantic": 87.630,
+    "gsap geometric": 90.063,
+}
+
+#: Table 2's search ranges for the learning rate and the hidden size (``models.train.TABLE2``).
+SEARCH = [(lr, hidden) for lr in (1e-4, 5e-3, 1e-3, 1e-2) for hidden in (128, 256, 512)]
 
 
 def _reusable(ckpt: Path, cfg: object, split_cfg: object) -> dict | None:
@@ -74,7 +105,8 @@ def _run(job: tuple[str, dict, int, str, str, int, int, str]) -> dict:
 
     cfg = replace(TrainConfig(seed=seed, epochs=epochs, patience=patience), **overrides)
     split_cfg = SplitConfig(setting=setting, seed=seed)
-    run_dir = Path(out) / f"{name.replace(' ', '-')}-{setting}-s{seed}"
+    tag = "".join(f"-{k}{overrides[k]:g}" for k in ("lr", "hidden") if k in overrides)  # a searched pair
+    run_dir = Path(out) / f"{name.replace(' ', '-')}-{setting}{tag}-s{seed}"
     t0 = time.perf_counter()
     ckpt = run_dir / "checkpoint.pt"
     saved = _reusable(ckpt, cfg, split_cfg)
@@ -83,8 +115,14 @@ def _run(job: tuple[str, dict, int, str, str, int, int, str]) -> dict:
         ckpt = train(graphs, run_dir, cfg, split_cfg, progress=False)
         saved = torch.load(ckpt, weights_only=False)
     m = saved["metrics"]
+    history = json.loads((Path(ckpt).parent / "metrics.json").read_text())["history"]
     row = {
         "name": name,
+        "lr": cfg.lr,
+        "hidden": cfg.hidden,
+        "val_accuracy": max(h["val_accuracy"] for h in history),
+        "converged": m["epochs_run"] < epochs,
+        "train_accuracy": [h.get("train_accuracy") for h in history],
         "seed": seed,
         "setting": setting,
         "accuracy": m["test_accuracy"],
@@ -123,6 +161,9 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=60, help="at most this many epochs per run")
     ap.add_argument("--patience", type=int, default=8, help="early-stopping patience")
     ap.add_argument("--rows", default=",".join(ROWS), help="comma-separated rows to run")
+    ap.add_argument(
+        "--search", action="store_true", help="choose each row's lr and hidden size on validation (Table 2's ranges)"
+    )
     ap.add_argument("--workers", type=int, default=2, help="runs at a time")
     ap.add_argument("--out", type=Path, default=Path("bench/table4"), help="prefix of the .md/.json results")
     args = ap.parse_args()
@@ -132,26 +173,62 @@ def main() -> None:
         ap.error(f"unknown rows {bad}; valid: {', '.join(ROWS)}")
     runs_dir = args.out.parent / (args.out.name + "-runs")
 
-    def job(row: str, seed: int, setting: str) -> tuple:
-        return (row, ROWS[row], seed, str(args.graphs), str(runs_dir), args.epochs, args.patience, setting)
+    def job(row: str, seed: int, setting: str, pair: tuple[float, int] | None = None) -> tuple:
+        overrides = ROWS[row] | ({"lr": pair[0], "hidden": pair[1]} if pair else {})
+        return (row, overrides, seed, str(args.graphs), str(runs_dir), args.epochs, args.patience, setting)
 
-    # seed 0 and the open-set runs first, so that a table cut short still has every column
-    jobs = [job(r, 0, "mixed") for r in rows] + [job(r, 0, "open-set") for r in rows]
-    jobs += [job(r, s, "mixed") for s in range(1, args.seeds) for r in rows]
-    t0 = time.perf_counter()
     results: list[dict] = []
     with mp.get_context("spawn").Pool(args.workers) as pool:
-        for i, res in enumerate(pool.imap_unordered(_run, jobs), 1):
-            results.append(res)
-            print(f"[{i}/{len(jobs)} {time.perf_counter() - t0:.0f}s] {res}", flush=True)
-            _write(results, rows, args, len(jobs))
+        if args.search:
+            planned = len(rows) * (len(SEARCH) + args.seeds - 1)
+            _run_all(pool, [job(r, 0, "mixed", pair) for r in rows for pair in SEARCH], results, rows, args, planned)
+            best = {r: _best_pair(results, r) for r in rows}
+            _run_all(
+                pool,
+                [job(r, s, "mixed", best[r]) for s in range(args.seeds) for r in rows],
+                results,
+                rows,
+                args,
+                planned,
+            )
+        else:
+            # seed 0 and the open-set runs first, so that a table cut short still has every column
+            jobs = [job(r, 0, "mixed") for r in rows] + [job(r, 0, "open-set") for r in rows]
+            jobs += [job(r, s, "mixed") for s in range(1, args.seeds) for r in rows]
+            _run_all(pool, jobs, results, rows, args, len(jobs))
     print(args.out.with_suffix(".md").read_text())
+
+
+def _run_all(pool: object, jobs: list[tuple], results: list[dict], rows: list[str], args, planned: int) -> None:
+    """Run ``jobs`` on the pool, adding each result to ``results`` (a run already there, the searched
+    seed 0 of a chosen pair, is not added twice) and rewriting the table after each."""
+    t0 = time.perf_counter()
+    for i, res in enumerate(pool.imap_unordered(_run, jobs), 1):
+        if not any(_same_run(res, r) for r in results):
+            results.append(res)
+        print(f"[{i}/{len(jobs)} {time.perf_counter() - t0:.0f}s] {res}", flush=True)
+        _write(results, rows, args, planned)
+
+
+def _same_run(a: dict, b: dict) -> bool:
+    return all(a[k] == b[k] for k in ("name", "seed", "setting", "lr", "hidden"))
+
+
+def _best_pair(results: list[dict], row: str) -> tuple[float, int]:
+    """The (lr, hidden) of the row's seed-0 search runs with the best validation accuracy."""
+    runs = [x for x in results if x["name"] == row and x["seed"] == 0 and x["setting"] == "mixed"]
+    # ties go to the pair listed first in SEARCH (the runs finish in any order)
+    top = max(runs, key=lambda x: (x["val_accuracy"], -SEARCH.index((x["lr"], x["hidden"]))))
+    return top["lr"], top["hidden"]
 
 
 def _write(results: list[dict], rows: list[str], args: argparse.Namespace, planned: int) -> None:
     """The table so far (rewritten after every run, so that a long run can be read while it goes)."""
     train_hours = sum(x["seconds"] for x in results) / 3600
     status = "complete" if len(results) == planned else f"partial: {len(results)} of {planned} runs"
+    if args.search:
+        _write_search(results, rows, args, f"{status}; {train_hours:.1f} h of single-thread training")
+        return
     lines = [
         f"Table 4 on our world ({args.graphs.name}), up to {args.seeds} seeds, at most {args.epochs} epochs "
         f"(patience {args.patience}); {status}; {train_hours:.1f} h of single-thread training.",
@@ -170,9 +247,49 @@ def _write(results: list[dict], rows: list[str], args: argparse.Namespace, plann
             f"| {_fmt(shuffled)} | {f'{smax[0]:.3g}' if smax else '-'} "
             f"| {_fmt([x['recall@1'] for x in open_set])} | {_fmt([x['recall@1 x_gd'] for x in open_set])} |"
         )
+    _save(args, lines, results)
+
+
+def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace, status: str) -> None:
+    """The paper's protocol: each row with its chosen pair, its seeds, converged runs and the paper's
+    figure; and Figure 8."""
+    lines = [
+        f"Table 4 on the paper's protocol ({args.graphs.name}, mixed set 6:2:2): lr and hidden size chosen on "
+        f"validation from Table 2's ranges (seed 0), then up to {args.seeds} seeds; at most {args.epochs} epochs, "
+        f"converged = stopped by early stopping (patience {args.patience}) before that; {status}.",
+        "",
+        "| row | lr | hidden | seeds | converged | test accuracy % | paper % | Recall@1 % | searched pairs |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    curves = {}
+    for r in rows:
+        search = [x for x in results if x["name"] == r and x["seed"] == 0]
+        if not search:
+            continue
+        pair = _best_pair(results, r)
+        runs = sorted(
+            (x for x in results if x["name"] == r and (x["lr"], x["hidden"]) == pair), key=lambda x: x["seed"]
+        )
+        curves[r] = runs[0]["train_accuracy"]
+        lines.append(
+            f"| {r} | {pair[0]:g} | {pair[1]} | {len(runs)} | {sum(x['converged'] for x in runs)} "
+            f"| {_fmt([x['accuracy'] for x in runs])} | {PAPER.get(r, '-')} | {_fmt([x['recall@1'] for x in runs])} "
+            f"| {len(search)} of {len(SEARCH)} |"
+        )
+    _save(args, lines, results)
+    figure8 = {r: [100 * a for a in c] for r, c in curves.items() if r in POOLING_ROWS and c and c[0] is not None}
+    plot_per_epoch(figure8, args.out.parent / f"{args.out.name}-figure8.png", "training accuracy %")
+
+
+def _save(args: argparse.Namespace, lines: list[str], results: list[dict]) -> None:
+    """The table as ``OUT.md`` and every run as ``OUT.json``."""
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     args.out.with_suffix(".json").write_text(json.dumps(results, indent=2) + "\n")
+
+
+#: The rows that differ only in their pooling (the paper's Figure 8).
+POOLING_ROWS = ("gsap", "add", "mean", "max", "set2set")
 
 
 if __name__ == "__main__":

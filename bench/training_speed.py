@@ -27,7 +27,7 @@ from pathlib import Path
 from statistics import mean, stdev
 
 #: The cells of a round: (checkout, pooling, bucket). ``bucket`` is ignored by a checkout without it.
-CELLS = (("before", "gsap", 1), ("now", "gsap", 1), ("now", "gsap", 8), ("before", "max", 1), ("now", "max", 8))
+CELLS = (("before", "gsap", 1), ("now", "gsap", 1), ("now", "gsap", 32), ("before", "max", 1), ("now", "max", 32))
 
 
 def worker(job: dict) -> dict:
@@ -140,7 +140,7 @@ def accuracy_rows(args: argparse.Namespace, trees: dict[str, Path | None]) -> tu
             results.append({"seed": seed, "tree": tree, "bucket": bucket} | r)
             print(f"seed {seed} {tree} bucket {bucket}: {r}", file=sys.stderr)
     lines = [
-        "| checkout | bucket | seeds | test accuracy | Recall@1 | best epoch | minutes per run |",
+        "| checkout | bucket | seeds | test accuracy | Recall@1 | best epoch / epochs run | minutes per run |",
         "|---|---|---|---|---|---|---|",
     ]
     for tree, bucket in (("before", 1), ("now", 1), ("now", args.bucket)):
@@ -150,9 +150,10 @@ def accuracy_rows(args: argparse.Namespace, trees: dict[str, Path | None]) -> tu
             v = [r[key] for r in rs]
             return f"{mean(v):.3f} +- {stdev(v):.3f}" if len(v) > 1 else fmt(float(v[0]))
 
+        epochs = [f"{r['best_epoch']}/{r['epochs_run']}" for r in rs]
         lines.append(
             f"| {tree} | {bucket if tree == 'now' else '-'} | {len(rs)} | {ms('test_accuracy')} | {ms('recall@1')} | "
-            f"{', '.join(str(r['best_epoch']) for r in rs)} | {mean(r['seconds'] for r in rs) / 60:.1f} |"
+            f"{', '.join(epochs)} | {mean(r['seconds'] for r in rs) / 60:.1f} |"
         )
     return lines, results
 
@@ -168,7 +169,7 @@ def main() -> None:
     ap.add_argument("--accuracy-seeds", type=lambda s: [int(v) for v in s.split(",")], default=[], help="e.g. 0,1,2")
     ap.add_argument("--accuracy-epochs", type=int, default=30, help="at most this many epochs per accuracy run")
     ap.add_argument("--patience", type=int, default=6, help="early stopping of the accuracy runs")
-    ap.add_argument("--bucket", type=int, default=8, help="the bucketed accuracy runs' TrainConfig.bucket")
+    ap.add_argument("--bucket", type=int, default=32, help="the bucketed accuracy runs' TrainConfig.bucket")
     ap.add_argument("--out", type=Path, help="also write the tables here (and .json beside)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -196,7 +197,8 @@ def main() -> None:
     if acc_lines:
         text += [
             "",
-            f"Trained to convergence on all of `{args.graphs.name}` (seed = split and weights):",
+            f"Trained on all of `{args.graphs.name}` with early stopping (patience {args.patience}, at most "
+            f"{args.accuracy_epochs} epochs; the seed is the split's and the weights'):",
             "",
             *acc_lines,
         ]

@@ -294,7 +294,7 @@ def fit(
 ) -> tuple[list[dict[str, float]], int]:
     """Train ``net`` on ``sets["train"]`` (feature columns ``names``) until validation accuracy has not
     improved for ``cfg.patience`` epochs, and leave it with the weights of its best epoch. Returns the
-    history (loss and validation accuracy per epoch) and the best epoch."""
+    history (loss, training and validation accuracy per epoch) and the best epoch."""
     rng = np.random.default_rng(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     metric = [i for i, n in enumerate(names) if n in METRIC_COLUMNS]
@@ -308,7 +308,7 @@ def fit(
     bar = tqdm(range(cfg.epochs), desc="training", unit="epoch", disable=not progress)
     for epoch in bar:
         net.train()
-        total, count = 0.0, 0
+        total, count, correct = 0.0, 0, 0
         for x, m, a, y in batches(sets["train"], cfg.batch_size, rng, cfg.bucket):
             if len(y) < 2:  # BatchNorm needs two graphs' worth of statistics
                 continue
@@ -322,9 +322,17 @@ def fit(
             opt.step()
             total += float(loss.detach()) * len(y)
             count += len(y)
+            correct += int((logp.detach().argmax(1) == y).sum())
         _, val_logp = predict(net, sets["val"])
         val_acc = float((val_logp.argmax(1) == sets["val"].target).mean())
-        history.append({"epoch": epoch, "loss": total / max(count, 1), "val_accuracy": val_acc})
+        history.append(
+            {
+                "epoch": epoch,
+                "loss": total / max(count, 1),
+                "train_accuracy": correct / max(count, 1),  # of the augmented batches, in training mode
+                "val_accuracy": val_acc,
+            }
+        )
         bar.set_postfix(loss=f"{total / max(count, 1):.3f}", val=f"{val_acc:.3f}")
         if val_acc > best:
             best, best_epoch = val_acc, epoch

@@ -35,7 +35,9 @@ def test_a_tiny_run_learns_places(tiny_dense_graphs, tmp_path):
         assert key in c
     assert c["kmax"] == 50 and len(c["feature_names"]) == c["model_config"]["in_channels"] == 26
     assert (tmp_path / "run" / "curves.png").is_file()
-    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["history"]
+    history = json.loads((tmp_path / "run" / "metrics.json").read_text())["history"]
+    assert history and all(0.0 <= h["train_accuracy"] <= 1.0 for h in history)
+    assert max(h["train_accuracy"] for h in history) > 2 * m["chance"]  # the paper's Figure 8 reads this
 
 
 def test_runs_are_reproducible(tiny_dense_graphs, tmp_path):
