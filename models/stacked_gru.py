@@ -17,7 +17,7 @@ What differs is the cost. ``nn.GRU`` on a CPU records about 15 autograd operatio
 GRUs one after the other: GSAP's three GRUs over ``kmax = 100`` steps are 300 sequential steps, ~4,500
 tiny operations forward and more backward, each dominated by its fixed cost. Here the GRUs advance
 together, one batched matrix product (``baddbmm``) per step for all of them, the input projections are
-computed once for the whole sequence, and a step is five operations forward and four backward (the
+computed once for the whole sequence, and a step is five operations forward and six backward (the
 factors that do not depend on the incoming gradient are computed for all steps at once).
 ``bench/training_speed.md`` has the measured difference.
 
@@ -60,11 +60,9 @@ class _StackedGRU(torch.autograd.Function):
         torch.add(steps_first[..., : 2 * hid], b_hh[:, None, : 2 * hid], out=base[..., : 2 * hid])
         base[..., 2 * hid :] = b_hh[:, None, 2 * hid :]
         gi_n = steps_first[..., 2 * hid :].contiguous()
-        tail_base = torch.cat([b_ih[:, : 2 * hid] + b_hh[:, : 2 * hid], b_hh[:, 2 * hid :]], -1)[:, None].expand(
-            p, b, -1
-        )
+        tail = torch.cat([b_ih[:, : 2 * hid] + b_hh[:, : 2 * hid], b_hh[:, 2 * hid :]], -1)  # [P, 3H]
+        tail_base = tail[:, None].expand(p, b, -1).contiguous()  # [P, B, 3H]
         tail_n = b_ih[:, None, 2 * hid :].expand(p, b, -1).contiguous()
-        tail_base = tail_base.contiguous()  # [P, B, 3H]
         w = w_hh.transpose(1, 2)  # [P, H, 3H]
         hs = proj.new_zeros(steps + 1, p, b, hid)  # hs[0] = h_0
         g = proj.new_empty(steps, p, b, 3 * hid)  # r_t, z_t (after the sigmoid), W_hn h_{t-1} + b_hn
@@ -97,7 +95,6 @@ class _StackedGRU(torch.autograd.Function):
         d_r, d_z, d_gn = (dgh[..., i * hid : (i + 1) * hid].unbind(0) for i in range(3))
         dgh_, dan_, f_n_, f_z_, f_r_, r_, z_ = (t.unbind(0) for t in (dgh, dan, f_n, f_z, f_r, r, z))
         dout_ = dout.view(b, p, steps, hid).permute(2, 1, 0, 3).unbind(0)  # [P, B, H] per step
-        wt = w_hh  # [P, 3H, H]: dL/dh_{t-1} gets dL/d(W_h h + b_h) W_h
         dh = dout_[steps - 1].contiguous()
         for t in range(steps - 1, -1, -1):
             torch.mul(dh, f_n_[t], out=dan_[t])
@@ -105,7 +102,7 @@ class _StackedGRU(torch.autograd.Function):
             torch.mul(dan_[t], f_r_[t], out=d_r[t])
             torch.mul(dan_[t], r_[t], out=d_gn[t])
             if t > 0:  # dL/dh_{t-1} = the output's own gradient + dh z + dL/d(W_h h + b_h) W_h
-                dh = torch.baddbmm(torch.addcmul(dout_[t - 1], dh, z_[t]), dgh_[t], wt)
+                dh = torch.baddbmm(torch.addcmul(dout_[t - 1], dh, z_[t]), dgh_[t], w_hh)  # w_hh: [P, 3H, H]
         # the input projections' gradient, real steps only (past K the input was zero), as [P, B, K, 3H]
         dproj = dout.new_empty(p, b, k, 3 * hid)
         dproj.permute(2, 0, 1, 3)[..., : 2 * hid].copy_(dgh[:k, ..., : 2 * hid])

@@ -167,8 +167,8 @@ def batch_indices(
     ``bucket=1`` gives the plain shuffled batches.
     """
     order = rng.permutation(len(nodes)) if rng is not None else np.arange(len(nodes))
-    run = size * max(bucket, 1)
     if bucket > 1:
+        run = size * bucket
         order = np.concatenate(
             [r[np.argsort(nodes[r], kind="stable")] for r in np.split(order, range(run, len(order), run))]
         )
