@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import os
 import signal
 import socket
 import subprocess
@@ -18,7 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-PACKAGES = ("runtime", "export", "models", "service", "sim", "baselines")
+from vpr.baselines.checkout import checkout_env
 
 
 def free_port() -> int:
@@ -32,14 +31,7 @@ class ServerProcess:
     """``vpr-serve`` of a source tree (None: this environment's install) in its own process."""
 
     def __init__(self, src: Path | None, db: Path, workers: int, tmp: Path) -> None:
-        env = dict(os.environ)
-        if src is not None:  # the older checkout's packages, under the vpr namespace, first on the path
-            layout = tmp / "layout" / "vpr"
-            layout.mkdir(parents=True, exist_ok=True)
-            for name in PACKAGES:
-                if (src / name).is_dir():
-                    (layout / name).symlink_to(src / name)
-            env["PYTHONPATH"] = str(layout.parent)
+        env = checkout_env(src, tmp)
         self.port = free_port()
         self.endpoint = f"tcp://127.0.0.1:{self.port}"
         cmd = [sys.executable, "-m", "vpr.service.server", "--db", str(db), "--bind", self.endpoint]

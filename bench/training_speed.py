@@ -3,22 +3,21 @@
     git worktree add /tmp/vpr-before <commit>      # the version to compare with
     .venv/bin/python bench/training_speed.py GRAPHS.npz --before /tmp/vpr-before --out bench/training_speed.md
     .venv/bin/python bench/training_speed.py GRAPHS.npz --before /tmp/vpr-before --accuracy-seeds 0,1,2 \\
-        --out bench/training_speed.md                 # and trained to convergence, old against new
+        --out bench/training_speed.md                 # and trained to early stopping, old against new
 
-Each cell is a fresh process that imports ``vpr`` from one checkout (the older one through a folder that
-links it as ``vpr``, first on ``PYTHONPATH``) and times ``models.train.fit`` (training batches and the
-validation pass, as ``vpr-train`` runs them) for a few epochs on the first graphs of the file's training
-split. The cells alternate between the checkouts in every round, so that a busy moment of a shared
-machine does not fall on one side only; the ratio is written per round. ``--accuracy-seeds`` then trains
-each checkout to convergence (early stopping on validation accuracy) on the whole file, once per seed,
-and compares the test accuracy and Recall@1.
+Each cell is a fresh process that imports ``vpr`` from one checkout (the older one's packages linked
+under ``vpr``, first on ``PYTHONPATH``: ``vpr.baselines.checkout``) and times ``models.train.fit``
+(training batches and the validation pass, as ``vpr-train`` runs them) for a few epochs on the first
+graphs of the file's training split. The cells alternate between the checkouts in every round, so that
+a busy moment of a shared machine does not fall on one side only; the ratio is written per round.
+``--accuracy-seeds`` then trains each checkout with early stopping on validation accuracy (at most
+``--accuracy-epochs``) on the whole file, once per seed, and compares the test accuracy and Recall@1.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -68,14 +67,12 @@ def worker(job: dict) -> dict:
 
 def run_cell(checkout: Path | None, job: dict) -> dict:
     """``worker(job)`` in a fresh process importing ``vpr`` from ``checkout`` (this one if None)."""
-    env = dict(os.environ)
-    with tempfile.TemporaryDirectory() as layout:
-        if checkout is not None:
-            (Path(layout) / "vpr").symlink_to(checkout)
-            env["PYTHONPATH"] = layout + os.pathsep + env.get("PYTHONPATH", "")
+    from vpr.baselines.checkout import checkout_env  # here: a worker may run an older checkout
+
+    with tempfile.TemporaryDirectory() as tmp:
         out = subprocess.run(
             [sys.executable, __file__, "--worker", json.dumps(job)],
-            env=env,
+            env=checkout_env(checkout, Path(tmp)),
             capture_output=True,
             text=True,
             check=False,
