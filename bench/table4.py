@@ -50,6 +50,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 from vpr.baselines.report import plot_per_epoch
+from vpr.models.train import TABLE2
 from vpr.runtime.readers.cli import comma_values
 
 ROWS = {
@@ -78,8 +79,8 @@ PAPER = {
     "gsap geometric": 90.063,
 }
 
-#: Table 2's search ranges for the learning rate and the hidden size (``models.train.TABLE2``).
-SEARCH = [(lr, hidden) for lr in (1e-4, 5e-3, 1e-3, 1e-2) for hidden in (128, 256, 512)]
+#: Table 2's search ranges for the learning rate and the hidden size, every pair.
+SEARCH = [(lr, hidden) for lr in TABLE2["lr"] for hidden in TABLE2["hidden"]]
 
 
 def _reusable(ckpt: Path, cfg: object, split_cfg: object) -> dict | None:
