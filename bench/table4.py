@@ -29,7 +29,10 @@ condition, the mixed set cut 6:2:2, 10 seeds) with ``--search``: every row first
 each learning rate and hidden size of Table 2's ranges and keeps the pair with the best validation
 accuracy, then trains its seeds with that pair; runs go on until early stopping (``--patience``
 epochs without a better validation accuracy; a run that reaches ``--epochs`` first is counted as not
-converged). The table then has the chosen pair, the converged runs and the paper's figure per row, and
+converged). ``--search-epochs N`` gives the searched runs a smaller budget of at most N epochs (same
+patience); the learning rate is constant, so such a run is the first N epochs of the full run of its pair
+and seed, and one that stopped early is that run, counted as the row's seed 0. The table then has the
+chosen pair, the converged runs and the paper's figure per row, and
 ``OUT-figure8.png`` draws the training accuracy per epoch of every pooling (seed 0), as the paper's
 Figure 8:
 
@@ -44,13 +47,12 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
-import statistics
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
 from vpr.baselines.report import plot_per_epoch
-from vpr.models.train import TABLE2
+from vpr.baselines.table4 import PAPER, SEARCH, best_pair, chosen_runs, fmt, same_run, searched_run
 from vpr.runtime.readers.cli import comma_values
 
 ROWS = {
@@ -67,22 +69,6 @@ ROWS = {
 }
 
 
-#: The paper's Table 4 (AirSim test accuracy %, mean of 10 seeds): GDP, GMP, GAP are global add, max and
-#: average pooling; "semantic and geometric based" is GSAP with the full features.
-PAPER = {
-    "gsap": 93.575,
-    "add": 91.485,
-    "max": 91.315,
-    "mean": 90.270,
-    "set2set": 88.570,
-    "gsap semantic": 87.630,
-    "gsap geometric": 90.063,
-}
-
-#: Table 2's search ranges for the learning rate and the hidden size, every pair.
-SEARCH = [(lr, hidden) for lr in TABLE2["lr"] for hidden in TABLE2["hidden"]]
-
-
 def _reusable(ckpt: Path, cfg: object, split_cfg: object) -> dict | None:
     """The checkpoint of a run already on disk with the same training and split configuration (runs are
     seeded and reproducible, so it need not be trained again), or None."""
@@ -95,8 +81,8 @@ def _reusable(ckpt: Path, cfg: object, split_cfg: object) -> dict | None:
     return saved if same else None
 
 
-def _run(job: tuple[str, dict, int, str, str, int, int, str]) -> dict:
-    name, overrides, seed, graphs, out, epochs, patience, setting = job
+def _run(job: tuple[str, dict, int, str, str, int, int, str, bool]) -> dict:
+    name, overrides, seed, graphs, out, epochs, patience, setting, search = job
     import torch
 
     torch.set_num_threads(1)
@@ -107,6 +93,7 @@ def _run(job: tuple[str, dict, int, str, str, int, int, str]) -> dict:
     cfg = replace(TrainConfig(seed=seed, epochs=epochs, patience=patience), **overrides)
     split_cfg = SplitConfig(setting=setting, seed=seed)
     tag = "".join(f"-{k}{overrides[k]:g}" for k in ("lr", "hidden") if k in overrides)  # a searched pair
+    tag += f"-search{epochs}" if search else ""  # a searched run on a smaller budget than the seeds'
     run_dir = Path(out) / f"{name.replace(' ', '-')}-{setting}{tag}-s{seed}"
     t0 = time.perf_counter()
     ckpt = run_dir / "checkpoint.pt"
@@ -123,6 +110,7 @@ def _run(job: tuple[str, dict, int, str, str, int, int, str]) -> dict:
         "hidden": cfg.hidden,
         "val_accuracy": max(h["val_accuracy"] for h in history),
         "converged": m["epochs_run"] < epochs,
+        "budget": epochs,
         "train_accuracy": [h.get("train_accuracy") for h in history],
         "seed": seed,
         "setting": setting,
@@ -147,14 +135,6 @@ def _run(job: tuple[str, dict, int, str, str, int, int, str]) -> dict:
     return row
 
 
-def _fmt(values: list[float]) -> str:
-    if not values:
-        return "-"
-    if len(values) == 1:
-        return f"{100 * values[0]:.1f}"
-    return f"{100 * statistics.mean(values):.1f} +- {100 * statistics.stdev(values):.1f}"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description="Table 4 of the paper on our world.")
     ap.add_argument("graphs", type=Path, help="graph dataset of the paper preset (vpr-graphs, full features)")
@@ -165,6 +145,7 @@ def main() -> None:
     ap.add_argument(
         "--search", action="store_true", help="choose each row's lr and hidden size on validation (Table 2's ranges)"
     )
+    ap.add_argument("--search-epochs", type=int, help="at most this many epochs per searched run (default: --epochs)")
     ap.add_argument("--workers", type=int, default=2, help="runs at a time")
     ap.add_argument("--out", type=Path, default=Path("bench/table4"), help="prefix of the .md/.json results")
     args = ap.parse_args()
@@ -174,24 +155,28 @@ def main() -> None:
         ap.error(f"unknown rows {bad}; valid: {', '.join(ROWS)}")
     runs_dir = args.out.parent / (args.out.name + "-runs")
 
-    def job(row: str, seed: int, setting: str, pair: tuple[float, int] | None = None) -> tuple:
+    args.search_epochs = args.search_epochs or args.epochs
+    if not 1 <= args.search_epochs <= args.epochs:
+        ap.error(f"--search-epochs must be between 1 and --epochs ({args.epochs}), got {args.search_epochs}")
+
+    def job(row: str, seed: int, setting: str, pair: tuple[float, int] | None = None, search: bool = False) -> tuple:
         overrides = ROWS[row] | ({"lr": pair[0], "hidden": pair[1]} if pair else {})
-        return (row, overrides, seed, str(args.graphs), str(runs_dir), args.epochs, args.patience, setting)
+        small = search and args.search_epochs < args.epochs
+        epochs = args.search_epochs if small else args.epochs
+        return (row, overrides, seed, str(args.graphs), str(runs_dir), epochs, args.patience, setting, small)
 
     results: list[dict] = []
     with mp.get_context("spawn").Pool(args.workers) as pool:
         if args.search:
-            planned = len(rows) * (len(SEARCH) + args.seeds - 1)
-            _run_all(pool, [job(r, 0, "mixed", pair) for r in rows for pair in SEARCH], results, rows, args, planned)
-            best = {r: _best_pair(results, r) for r in rows}
-            _run_all(
-                pool,
-                [job(r, s, "mixed", best[r]) for s in range(args.seeds) for r in rows],
-                results,
-                rows,
-                args,
-                planned,
-            )
+            planned = len(rows) * (len(SEARCH) + args.seeds - (args.search_epochs == args.epochs))
+            searched = [job(r, 0, "mixed", pair, search=True) for r in rows for pair in SEARCH]
+            _run_all(pool, searched, results, rows, args, planned)
+            best = {r: best_pair(results, r, args.search_epochs) for r in rows}
+            seeds = [job(r, s, "mixed", best[r]) for s in range(args.seeds) for r in rows]
+            # a chosen pair's searched run that stopped early is its full run: it is the row's seed 0
+            seeds = [j for j in seeds if not (j[2] == 0 and _stopped_early(results, j[0], best[j[0]], args))]
+            planned = len(results) + len(seeds)
+            _run_all(pool, seeds, results, rows, args, planned)
         else:
             # seed 0 and the open-set runs first, so that a table cut short still has every column
             jobs = [job(r, 0, "mixed") for r in rows] + [job(r, 0, "open-set") for r in rows]
@@ -200,27 +185,21 @@ def main() -> None:
     print(args.out.with_suffix(".md").read_text())
 
 
+def _stopped_early(results: list[dict], row: str, pair: tuple[float, int], args: argparse.Namespace) -> bool:
+    """Whether the row's searched seed-0 run of ``pair`` had a smaller budget and stopped early."""
+    run = searched_run(results, row, pair, args.search_epochs)
+    return args.search_epochs < args.epochs and run is not None and run["converged"]
+
+
 def _run_all(pool: object, jobs: list[tuple], results: list[dict], rows: list[str], args, planned: int) -> None:
     """Run ``jobs`` on the pool, adding each result to ``results`` (a run already there, the searched
     seed 0 of a chosen pair, is not added twice) and rewriting the table after each."""
     t0 = time.perf_counter()
     for i, res in enumerate(pool.imap_unordered(_run, jobs), 1):
-        if not any(_same_run(res, r) for r in results):
+        if not any(same_run(res, r) for r in results):
             results.append(res)
         print(f"[{i}/{len(jobs)} {time.perf_counter() - t0:.0f}s] {res}", flush=True)
         _write(results, rows, args, planned)
-
-
-def _same_run(a: dict, b: dict) -> bool:
-    return all(a[k] == b[k] for k in ("name", "seed", "setting", "lr", "hidden"))
-
-
-def _best_pair(results: list[dict], row: str) -> tuple[float, int]:
-    """The (lr, hidden) of the row's seed-0 search runs with the best validation accuracy."""
-    runs = [x for x in results if x["name"] == row and x["seed"] == 0 and x["setting"] == "mixed"]
-    # ties go to the pair listed first in SEARCH (the runs finish in any order)
-    top = max(runs, key=lambda x: (x["val_accuracy"], -SEARCH.index((x["lr"], x["hidden"]))))
-    return top["lr"], top["hidden"]
 
 
 def _write(results: list[dict], rows: list[str], args: argparse.Namespace, planned: int) -> None:
@@ -244,9 +223,9 @@ def _write(results: list[dict], rows: list[str], args: argparse.Namespace, plann
         shuffled = [x["shuffled_accuracy"] for x in mixed if "shuffled_accuracy" in x]
         smax = [x["gsap_score_max"] for x in mixed if "gsap_score_max" in x]
         lines.append(
-            f"| {r} | {len(mixed)} | {_fmt([x['accuracy'] for x in mixed])} | {_fmt([x['recall@1'] for x in mixed])} "
-            f"| {_fmt(shuffled)} | {f'{smax[0]:.3g}' if smax else '-'} "
-            f"| {_fmt([x['recall@1'] for x in open_set])} | {_fmt([x['recall@1 x_gd'] for x in open_set])} |"
+            f"| {r} | {len(mixed)} | {fmt([x['accuracy'] for x in mixed])} | {fmt([x['recall@1'] for x in mixed])} "
+            f"| {fmt(shuffled)} | {f'{smax[0]:.3g}' if smax else '-'} "
+            f"| {fmt([x['recall@1'] for x in open_set])} | {fmt([x['recall@1 x_gd'] for x in open_set])} |"
         )
     _save(args, lines, results)
 
@@ -254,27 +233,26 @@ def _write(results: list[dict], rows: list[str], args: argparse.Namespace, plann
 def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace, status: str) -> None:
     """The paper's protocol: each row with its chosen pair, its seeds, converged runs and the paper's
     figure; and Figure 8."""
+    budget = f" (searched runs: at most {args.search_epochs} epochs)" if args.search_epochs < args.epochs else ""
     lines = [
         f"Table 4 on the paper's protocol ({args.graphs.name}, mixed set 6:2:2): lr and hidden size chosen on "
-        f"validation from Table 2's ranges (seed 0), then up to {args.seeds} seeds; at most {args.epochs} epochs, "
-        f"converged = stopped by early stopping (patience {args.patience}) before that; {status}.",
+        f"validation from Table 2's ranges (seed 0){budget}, then up to {args.seeds} seeds; at most {args.epochs} "
+        f"epochs, converged = stopped by early stopping (patience {args.patience}) before that; {status}.",
         "",
         "| row | lr | hidden | seeds | converged | test accuracy % | paper % | Recall@1 % | searched pairs |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     curves = {}
     for r in rows:
-        search = [x for x in results if x["name"] == r and x["seed"] == 0]
+        search = [x for x in results if x["name"] == r and x["seed"] == 0 and x["budget"] == args.search_epochs]
         if not search:
             continue
-        pair = _best_pair(results, r)
-        runs = sorted(
-            (x for x in results if x["name"] == r and (x["lr"], x["hidden"]) == pair), key=lambda x: x["seed"]
-        )
-        curves[r] = runs[0]["train_accuracy"]
+        pair = best_pair(results, r, args.search_epochs)
+        runs = chosen_runs(results, r, args.search_epochs, args.epochs)
+        curves[r] = runs[0]["train_accuracy"] if runs and runs[0]["seed"] == 0 else None
         lines.append(
             f"| {r} | {pair[0]:g} | {pair[1]} | {len(runs)} | {sum(x['converged'] for x in runs)} "
-            f"| {_fmt([x['accuracy'] for x in runs])} | {PAPER.get(r, '-')} | {_fmt([x['recall@1'] for x in runs])} "
+            f"| {fmt([x['accuracy'] for x in runs])} | {PAPER.get(r, '-')} | {fmt([x['recall@1'] for x in runs])} "
             f"| {len(search)} of {len(SEARCH)} |"
         )
     _save(args, lines, results)

@@ -1,0 +1,71 @@
+"""Which runs of ``bench/table4.py`` count where (its docstring has the protocol): the paper's figures,
+the searched pairs, the chosen pair of a row and the runs that are its seeds, and the table's cells.
+
+A run is the dict ``bench/table4.py`` writes per training run: ``name`` (the row), ``seed``, ``setting``,
+``lr``, ``hidden``, ``budget`` (its epoch limit), ``converged`` (stopped by early stopping before the
+budget), ``val_accuracy`` (the best epoch's), ``accuracy`` (test) and more.
+"""
+
+from __future__ import annotations
+
+import statistics
+
+from vpr.models.train import TABLE2
+
+#: The paper's Table 4 (AirSim test accuracy %, mean of 10 seeds): GDP, GMP, GAP are global add, max and
+#: average pooling; "semantic and geometric based" is GSAP with the full features.
+PAPER = {
+    "gsap": 93.575,
+    "add": 91.485,
+    "max": 91.315,
+    "mean": 90.270,
+    "set2set": 88.570,
+    "gsap semantic": 87.630,
+    "gsap geometric": 90.063,
+}
+
+#: Table 2's search ranges for the learning rate and the hidden size, every pair.
+SEARCH = [(lr, hidden) for lr in TABLE2["lr"] for hidden in TABLE2["hidden"]]
+
+
+def fmt(values: list[float]) -> str:
+    """A table cell of accuracies in [0, 1]: ``-`` for none, the one value, or mean +- std, in %."""
+    if not values:
+        return "-"
+    if len(values) == 1:
+        return f"{100 * values[0]:.1f}"
+    return f"{100 * statistics.mean(values):.1f} +- {100 * statistics.stdev(values):.1f}"
+
+
+def same_run(a: dict, b: dict) -> bool:
+    """Whether two runs are one: the same row, seed, setting, pair and budget."""
+    return all(a[k] == b[k] for k in ("name", "seed", "setting", "lr", "hidden", "budget"))
+
+
+def best_pair(results: list[dict], row: str, budget: int) -> tuple[float, int]:
+    """The (lr, hidden) of the row's searched seed-0 runs (of ``budget`` epochs) with the best validation
+    accuracy; ties go to the pair listed first in ``SEARCH`` (the runs finish in any order)."""
+    runs = [x for x in results if x["name"] == row and x["seed"] == 0 and x["setting"] == "mixed"]
+    runs = [x for x in runs if x["budget"] == budget]
+    if not runs:
+        raise ValueError(f"no searched seed-0 run of {row!r} with a budget of {budget} epochs")
+    top = max(runs, key=lambda x: (x["val_accuracy"], -SEARCH.index((x["lr"], x["hidden"]))))
+    return top["lr"], top["hidden"]
+
+
+def searched_run(results: list[dict], row: str, pair: tuple[float, int], budget: int) -> dict | None:
+    """The row's searched seed-0 run of ``pair`` on ``budget`` epochs, or None."""
+    match = (x for x in results if x["name"] == row and x["seed"] == 0 and x["setting"] == "mixed")
+    return next((x for x in match if (x["lr"], x["hidden"]) == pair and x["budget"] == budget), None)
+
+
+def chosen_runs(results: list[dict], row: str, search_epochs: int, epochs: int) -> list[dict]:
+    """The runs that are the row's seeds, by seed: its chosen pair's runs of ``epochs``, and, when the
+    searched runs had fewer (``search_epochs``), the searched seed-0 run if it stopped early (the learning
+    rate is constant, so it is then the full run)."""
+    pair = best_pair(results, row, search_epochs)
+    runs = [x for x in results if x["name"] == row and (x["lr"], x["hidden"]) == pair and x["budget"] == epochs]
+    if search_epochs < epochs and not any(x["seed"] == 0 for x in runs):
+        first = searched_run(results, row, pair, search_epochs)
+        runs += [first] if first is not None and first["converged"] else []
+    return sorted(runs, key=lambda x: x["seed"])

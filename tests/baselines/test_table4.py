@@ -1,0 +1,44 @@
+"""bench/table4.py's choice of runs (vpr.baselines.table4): the searched pair of a row, the runs that are
+its seeds when the searched runs had a smaller budget, and the table's cells; on literal runs."""
+
+from __future__ import annotations
+
+import pytest
+
+from vpr.baselines.table4 import SEARCH, best_pair, chosen_runs, fmt, same_run
+
+
+def run(seed: int, pair: tuple[float, int], budget: int, val: float = 0.5, converged: bool = True, **kw) -> dict:
+    return {"name": "gsap", "seed": seed, "setting": "mixed", "lr": pair[0], "hidden": pair[1], "budget": budget,
+            "val_accuracy": val, "converged": converged, "accuracy": 0.9, **kw}  # fmt: skip
+
+
+def test_the_best_validation_pair_of_the_searched_budget_is_chosen_and_ties_go_to_the_first_listed():
+    a, b, c = SEARCH[0], SEARCH[1], SEARCH[2]
+    results = [run(0, a, 30, 0.7), run(0, b, 30, 0.8), run(0, c, 30, 0.8), run(0, a, 100, 0.95)]
+    assert best_pair(results, "gsap", 30) == b  # b and c tie: b is listed first; the 100-epoch run is no search
+    assert best_pair(results, "gsap", 100) == a
+    with pytest.raises(ValueError, match="no searched seed-0 run of 'max'"):
+        best_pair(results, "max", 30)
+
+
+def test_a_searched_run_that_stopped_early_is_the_rows_seed_0_and_one_cut_by_its_budget_is_not():
+    a, b = SEARCH[0], SEARCH[1]
+    seeds = [run(s, a, 100) for s in (1, 2)]
+    stopped = [run(0, a, 30, 0.9, converged=True), run(0, b, 30, 0.8)]
+    assert [x["seed"] for x in chosen_runs(stopped + seeds, "gsap", 30, 100)] == [0, 1, 2]
+    cut = [run(0, a, 30, 0.9, converged=False), run(0, b, 30, 0.8)]
+    assert [x["seed"] for x in chosen_runs(cut + seeds, "gsap", 30, 100)] == [1, 2]
+    full0 = run(0, a, 100, accuracy=0.5)
+    chosen = chosen_runs(cut + seeds + [full0], "gsap", 30, 100)
+    assert [x["seed"] for x in chosen] == [0, 1, 2] and chosen[0]["budget"] == 100
+    # one budget for both: the searched seed-0 run of the chosen pair is the seed 0
+    same = [run(0, a, 100, 0.9, converged=False), run(0, b, 100, 0.8), *seeds]
+    assert [x["seed"] for x in chosen_runs(same, "gsap", 100, 100)] == [0, 1, 2]
+
+
+def test_runs_of_another_budget_are_other_runs_and_cells_read_as_percent():
+    a = SEARCH[0]
+    assert same_run(run(0, a, 30), run(0, a, 30, val=0.1))
+    assert not same_run(run(0, a, 30), run(0, a, 100))
+    assert fmt([]) == "-" and fmt([0.9]) == "90.0" and fmt([0.9, 0.8]) == "85.0 +- 7.1"
