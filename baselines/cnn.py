@@ -15,7 +15,22 @@ image and channel (``"image"``). Augmentation (``augment=True``, training only, 
 contrast about the image mean in [0.7, 1.3], brightness gain in [0.6, 1.4], per-channel gain in
 [0.9, 1.1], gamma in [0.7, 1.5], and a translation of up to ``shift`` pixels (edge pixels repeated):
 generic photometric jitter, not modelled on any test condition, and no mirroring (a mirrored street is
-another place). Adam (learning rate ``lr``, L2 weight decay ``weight_decay``) for ``epochs`` epochs;
+another place).
+
+``augment="appearance"`` (opt-in, ``bench/baselines_unseen.py``) trains with the segmenter's appearance
+augmentation instead, so that a comparison with the graph model (whose segmenter learnt from it) is
+fair: each training image, every time it is drawn into a batch, goes through
+``vpr.models.seg_augment.photometric`` with the default ``AugmentConfig`` (fog by Koschmieder's law
+placed by the frame's depth, sky by its labels; brightness, contrast, saturation, white balance and
+hue; strong darkening or a mild gamma; blur; noise), drawn from a generator seeded by ``seed``; the
+frames' depth and labels are kept at the input size for it (nearest neighbour; a frame without labels
+counts no pixel as sky). Then the same ``shift`` translation, but *not* the generic jitter: the
+segmenter's transforms already change brightness, contrast, colour and gamma, over ranges that cover
+the jitter's, so stacking both would train the baselines on harsher appearance change than the
+segmenter saw (a darkened image darkened again), not on the same. The segmenter's geometric transforms
+(scale, crop, mirroring) are left out: a mirrored street is another place, and the translation stands
+for the crop. ``False`` and ``True`` train exactly as before (and leave the config, and so the cached
+baselines' keys, as they were). Adam (learning rate ``lr``, L2 weight decay ``weight_decay``) for ``epochs`` epochs;
 with validation frames given, the epoch with the lowest validation loss is kept (the later one on a
 tie), else the last.
 
@@ -62,11 +77,13 @@ from tqdm import tqdm
 from vpr.baselines.base import DenseCosine, as_frames, check_training_set
 from vpr.baselines.cnn_training import (
     INPUT_NORMS,
+    appearance,
     augment,
     kmeans,
     normalise_images,
     place_batches,
     preprocess,
+    preprocess_rgbd,
     ranking_loss,
     squared_distances,
 )
@@ -76,6 +93,9 @@ from vpr.runtime.frame import Frame
 CNN_FORMAT = "graphvpr-baseline-cnn"
 CNN_FORMAT_VERSION = 1
 BACKBONE_WIDTHS = (32, 64, 96, 128, 128)
+#: ``CNNConfig.augment``'s values: none, the generic jitter and shift, the segmenter's appearance and shift
+APPEARANCE = "appearance"
+AUGMENTS = (False, True, APPEARANCE)
 
 
 @dataclass(frozen=True)
@@ -88,7 +108,7 @@ class CNNConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     input_norm: str = "fixed"  # one of INPUT_NORMS (see ``normalise_images``)
-    augment: bool = True
+    augment: bool | str = True  # one of AUGMENTS (module docstring)
     shift: int = 8  # pixels of random translation (augmentation)
     threads: int = 2  # torch threads while training
     seed: int = 0
@@ -102,6 +122,8 @@ class CNNConfig:
             raise ValueError("lr must be > 0, weight_decay and shift >= 0")
         if self.input_norm not in INPUT_NORMS:
             raise ValueError(f"unknown input_norm {self.input_norm!r}; valid: {', '.join(INPUT_NORMS)}")
+        if not (isinstance(self.augment, bool) or self.augment == APPEARANCE):
+            raise ValueError(f"unknown augment {self.augment!r}; valid: {', '.join(map(repr, AUGMENTS))}")
 
     @property
     def descriptor_dim(self) -> int:
@@ -317,7 +339,11 @@ class _CNNDescriptor(DenseCosine):
             t0 = time.perf_counter()
             torch.manual_seed(c.seed)
             gen = torch.Generator().manual_seed(c.seed)
-            images = preprocess(frames, c.width, c.height, progress, f"{self.name}: frames")
+            scene = None  # depth and labels at the input size, for the appearance augmentation
+            if c.augment == APPEARANCE:
+                images, *scene = preprocess_rgbd(frames, c.width, c.height, progress, f"{self.name}: frames")
+            else:
+                images = preprocess(frames, c.width, c.height, progress, f"{self.name}: frames")
             val = None
             if val_frames is not None and vp is not None:
                 val = (preprocess(val_frames, c.width, c.height, progress, f"{self.name}: val frames"), vp)
@@ -325,7 +351,7 @@ class _CNNDescriptor(DenseCosine):
             self.train_info = {}
             net = self._make_net(p)
             self._prepare(net, images, p, gen)
-            best = self._train(net, (images, p), val, gen, progress)
+            best = self._train(net, (images, p), val, gen, progress, scene)
             if best is not None:
                 net.load_state_dict(best[2])
             self.net = net.eval()
@@ -348,12 +374,15 @@ class _CNNDescriptor(DenseCosine):
         val: tuple[torch.Tensor, np.ndarray] | None,
         gen: torch.Generator,
         progress: bool,
+        scene: Sequence[np.ndarray] | None = None,
     ) -> tuple[float, int, dict] | None:
         """Adam for ``config.epochs`` epochs on ``train`` (images, places); the history in ``self.history``.
-        Returns the (validation loss, epoch, weights) of the best epoch, None without validation."""
+        ``scene`` is the training images' (depth, labels) for the appearance augmentation. Returns the
+        (validation loss, epoch, weights) of the best epoch, None without validation."""
         c = self.config
         images, p = train
         rng = np.random.default_rng(c.seed)
+        looks = np.random.default_rng([c.seed, 1])  # the appearance augmentation's draws, a stream of their own
         opt = torch.optim.Adam(net.parameters(), lr=c.lr, weight_decay=c.weight_decay)
         epochs = [self._batches(p, rng) for _ in range(c.epochs)]
         bar = tqdm(total=sum(map(len, epochs)), desc=f"{self.name}: training", unit="step", disable=not progress)
@@ -363,7 +392,7 @@ class _CNNDescriptor(DenseCosine):
             net.train()
             losses = []
             for idx in batches:
-                x = normalise_images(augment(images[idx], c.shift, gen) if c.augment else images[idx], c.input_norm)
+                x = normalise_images(self._augmented(images[idx], idx, scene, gen, looks), c.input_norm)
                 loss = self._loss(net, x, torch.from_numpy(p[idx]))
                 opt.zero_grad()
                 loss.backward()
@@ -381,6 +410,22 @@ class _CNNDescriptor(DenseCosine):
             bar.set_postfix({k: f"{v:.3f}" for k, v in row.items() if k != "epoch"})
         bar.close()
         return best
+
+    def _augmented(
+        self,
+        batch: torch.Tensor,
+        idx: np.ndarray,
+        scene: Sequence[np.ndarray] | None,
+        gen: torch.Generator,
+        looks: np.random.Generator,
+    ) -> torch.Tensor:
+        """The training images ``batch`` (rows ``idx``) as ``config.augment`` says (module docstring)."""
+        c = self.config
+        if c.augment == APPEARANCE:
+            assert scene is not None, "the appearance augmentation needs the frames' depth and labels"
+            depth, labels = scene
+            return augment(appearance(batch, depth[idx], labels[idx], looks), c.shift, gen, jitter=False)
+        return augment(batch, c.shift, gen) if c.augment else batch
 
     def _batched(self, fn: Callable[[torch.Tensor], torch.Tensor], images: torch.Tensor) -> torch.Tensor:
         """``fn`` of the normalised images, 64 at a time, concatenated (``images`` must not be empty)."""

@@ -1,6 +1,8 @@
 """The training-side pieces of the CNN baselines (``vpr.baselines.cnn``, whose docstring describes them):
-frames to input tensors, the two input normalisations, the augmentation, NetVLAD's P x K batches of
-places, its triplet ranking loss, and the k-means of its centre initialisation.
+frames to input tensors (with their depth and labels for the appearance augmentation), the two input
+normalisations, the augmentations (the generic jitter and shift, and the segmenter's appearance
+transforms), NetVLAD's P x K batches of places, its triplet ranking loss, and the k-means of its centre
+initialisation.
 """
 
 from __future__ import annotations
@@ -34,6 +36,30 @@ def preprocess(
     return torch.from_numpy(out)
 
 
+def preprocess_rgbd(
+    frames: Sequence[Frame], width: int, height: int, progress: bool = False, what: str = ""
+) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+    """``preprocess``'s images, each frame read once, with its depth and labels at the same size, for
+    ``appearance``: ``(images (N, 3, height, width) uint8, depth (N, height, width) float32 metres with
+    NaN invalid, labels (N, height, width) uint8)``. Depth and labels are resized by nearest neighbour
+    (no blended depths or class ids, as ``vpr.models.seg_augment.geometric``); a frame without labels
+    gets void (0) everywhere, so that its fog treats no pixel as sky (as ``fog_distance`` without labels)."""
+    images = np.empty((len(frames), 3, height, width), np.uint8)
+    depth = np.empty((len(frames), height, width), np.float32)
+    labels = np.zeros((len(frames), height, width), np.uint8)
+    for i, f in enumerate(tqdm(frames, desc=what or "loading", unit="frame", disable=not progress)):
+        rgb, d, lab = rgb_of(f), f.depth, f.labels
+        if rgb.shape[:2] != (height, width):
+            rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+            d = cv2.resize(d, (width, height), interpolation=cv2.INTER_NEAREST)
+            lab = None if lab is None else cv2.resize(lab, (width, height), interpolation=cv2.INTER_NEAREST)
+        images[i] = rgb.transpose(2, 0, 1)
+        depth[i] = d
+        if lab is not None:
+            labels[i] = lab
+    return torch.from_numpy(images), depth, labels
+
+
 def normalise_images(images: torch.Tensor, mode: str = "fixed") -> torch.Tensor:
     """The networks' float input of images (uint8, or float in [0, 1]): ``"image"`` standardises each
     image's channels to zero mean and unit deviation, ``"fixed"`` maps ``v`` to ``(v - 0.45) / 0.25``."""
@@ -46,25 +72,44 @@ def normalise_images(images: torch.Tensor, mode: str = "fixed") -> torch.Tensor:
     raise ValueError(f"unknown input normalisation {mode!r}; valid: {', '.join(INPUT_NORMS)}")
 
 
-def augment(images: torch.Tensor, shift: int, gen: torch.Generator) -> torch.Tensor:
-    """Photometric jitter and a random translation of a uint8 batch (module docstring): floats in
-    [0, 1], for ``normalise_images``."""
+def augment(images: torch.Tensor, shift: int, gen: torch.Generator, jitter: bool = True) -> torch.Tensor:
+    """Photometric jitter (unless ``jitter`` is False) and a random translation of a uint8 batch (module
+    docstring): floats in [0, 1], for ``normalise_images``."""
     x = images.float() / 255.0
     b = len(x)
 
     def uniform(lo: float, hi: float, *shape: int) -> torch.Tensor:
         return lo + (hi - lo) * torch.rand(b, *shape, generator=gen)
 
-    mean = x.mean(dim=(1, 2, 3), keepdim=True)
-    x = (x - mean) * uniform(0.7, 1.3, 1, 1, 1) + mean
-    x = x * uniform(0.6, 1.4, 1, 1, 1) * uniform(0.9, 1.1, 3, 1, 1)
-    x = x.clamp(0.0, 1.0) ** uniform(0.7, 1.5, 1, 1, 1)
+    if jitter:
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+        x = (x - mean) * uniform(0.7, 1.3, 1, 1, 1) + mean
+        x = x * uniform(0.6, 1.4, 1, 1, 1) * uniform(0.9, 1.1, 3, 1, 1)
+        x = x.clamp(0.0, 1.0) ** uniform(0.7, 1.5, 1, 1, 1)
     if shift > 0:
         h, w = x.shape[2:]
         padded = F.pad(x, (shift, shift, shift, shift), mode="replicate")
         offs = torch.randint(0, 2 * shift + 1, (b, 2), generator=gen).tolist()
         x = torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(offs)])
     return x
+
+
+def appearance(images: torch.Tensor, depth: np.ndarray, labels: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
+    """The segmenter's appearance transforms (``vpr.models.seg_augment.photometric`` with the default
+    ``AugmentConfig``: fog placed by ``depth`` and ``labels``, colour jitter, strong darkening, blur,
+    noise) on each image of a uint8 batch ``(B, 3, H, W)``, drawn from ``rng`` in batch order; ``depth``
+    and ``labels`` are the images' ``(B, H, W)`` (``preprocess_rgbd``). Returns a uint8 batch of the same
+    shape."""
+    from vpr.models.seg_augment import AugmentConfig, photometric  # numpy and OpenCV only
+
+    if depth.shape != (len(images), *images.shape[2:]) or labels.shape != depth.shape:
+        raise ValueError(f"need one depth and label image per image {tuple(images.shape)}, got {depth.shape}")
+    cfg = AugmentConfig()
+    hwc = images.permute(0, 2, 3, 1).numpy()
+    out = np.stack(
+        [photometric(np.ascontiguousarray(x), d, lab, rng, cfg) for x, d, lab in zip(hwc, depth, labels, strict=True)]
+    )
+    return torch.from_numpy(out.transpose(0, 3, 1, 2).copy())
 
 
 def place_batches(places: np.ndarray, per_batch: int, per_place: int, rng: np.random.Generator) -> list[np.ndarray]:

@@ -166,3 +166,84 @@ def test_errors_name_what_is_wrong(tmp_path):
         AMOSNetConfig(width=16)
     with pytest.raises(FileNotFoundError):
         AMOSNetLike.load(tmp_path / "none.pt")
+
+
+# ------------------------------------------------------------------------ the appearance augmentation
+
+
+def _scene_frames(places: int, per_place: int) -> list[Frame]:
+    """``_frames`` with a depth ramp (invalid at the top rows) and, on every other frame, labels."""
+    out = []
+    for i, f in enumerate(_frames(places, per_place)):
+        depth = np.tile(np.linspace(2.0, 60.0, 48, dtype=np.float32)[:, None], (1, 64))
+        depth[:6] = np.nan
+        labels = np.full((48, 64), 2, np.uint8) if i % 2 else None
+        if labels is not None:
+            labels[:6] = 1  # sky
+        out.append(Frame(f.rgb, depth, labels, f.intrinsics, meta=f.meta))
+    return out
+
+
+def test_default_configs_are_unchanged_so_are_the_cached_baselines_keys():
+    from dataclasses import asdict
+
+    # vpr.baselines.compare.cache_key hashes asdict(config): a new field would retrain every cached baseline
+    assert asdict(AMOSNetConfig()) == {
+        "width": 128, "height": 96, "epochs": 30, "lr": 1e-3, "weight_decay": 1e-4, "input_norm": "fixed",
+        "augment": True, "shift": 8, "threads": 2, "seed": 0, "batch_size": 32, "grid": 2, "hidden": 512,
+        "dropout": 0.5,
+    }  # fmt: skip
+    assert set(asdict(NetVLADConfig())) - set(asdict(AMOSNetConfig())) == {
+        "clusters", "margin", "places_per_batch", "frames_per_place", "hard_negatives", "init_descriptors",
+    }  # fmt: skip
+    assert NetVLADConfig(augment="appearance").augment == "appearance"
+    with pytest.raises(ValueError, match="valid: False, True, 'appearance'"):
+        AMOSNetConfig(augment="fog")
+
+
+def test_appearance_changes_images_is_seeded_and_keeps_shape_and_dtype():
+    from vpr.baselines.cnn_training import appearance, preprocess_rgbd
+
+    frames = _scene_frames(4, 2)
+    images, depth, labels = preprocess_rgbd(frames, 64, 48)
+    assert images.shape == (8, 3, 48, 64) and images.dtype == torch.uint8
+    assert depth.shape == labels.shape == (8, 48, 64) and depth.dtype == np.float32 and labels.dtype == np.uint8
+    assert not labels[0].any() and (labels[1][:6] == 1).all()  # no labels: void everywhere, never sky
+    a = appearance(images, depth, labels, np.random.default_rng(3))
+    assert a.shape == images.shape and a.dtype == torch.uint8
+    assert all((a[i] != images[i]).any() for i in range(len(a)))
+    torch.testing.assert_close(appearance(images, depth, labels, np.random.default_rng(3)), a, rtol=0, atol=0)
+    assert (appearance(images, depth, labels, np.random.default_rng(4)) != a).any()
+    small = preprocess_rgbd(frames[:2], 32, 32)  # resized: depth and labels by nearest neighbour
+    assert small[0].shape == (2, 3, 32, 32) and np.isnan(small[1][:, 0]).all() and (small[2][1, 0] == 1).all()
+    with pytest.raises(ValueError, match="one depth and label image per image"):
+        appearance(images, depth[:2], labels[:2], np.random.default_rng(0))
+
+
+def test_the_off_switch_draws_exactly_the_old_batches():
+    from vpr.baselines.cnn_training import augment
+
+    images = torch.randint(0, 256, (6, 3, 48, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    idx = np.arange(6)
+    for on in (True, False):
+        m = AMOSNetLike(AMOSNetConfig(**SMALL, augment=on))
+        looks = np.random.default_rng(9)
+        before = looks.bit_generator.state
+        got = m._augmented(images, idx, None, torch.Generator().manual_seed(5), looks)
+        old = augment(images, 8, torch.Generator().manual_seed(5)) if on else images  # the expression it replaced
+        torch.testing.assert_close(got, old, rtol=0, atol=0)
+        assert looks.bit_generator.state == before  # the appearance stream is not touched
+
+
+def test_training_with_the_appearance_augmentation_is_seeded_and_differs_from_the_generic_one():
+    frames = _scene_frames(4, 2)
+    places = [f.meta.place for f in frames]
+    cfg = AMOSNetConfig(**SMALL, epochs=2, augment="appearance", dropout=0.0, batch_size=8)
+    m = AMOSNetLike(cfg).fit(frames, places)
+    d = m.describe(frames)
+    np.testing.assert_allclose(AMOSNetLike(cfg).fit(frames, places).describe(frames), d, atol=1e-6)
+    generic = AMOSNetLike(AMOSNetConfig(**SMALL, epochs=2, dropout=0.0, batch_size=8)).fit(frames, places)
+    assert not np.allclose(generic.describe(frames), d, atol=1e-4)
+    vcfg = NetVLADConfig(**SMALL, epochs=1, clusters=4, places_per_batch=4, frames_per_place=2, augment="appearance")
+    v = NetVLADLike(vcfg).fit(frames, places)
+    assert v.describe(frames).shape == (8, v.dim) and v.config.augment == "appearance"
