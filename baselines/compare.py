@@ -1,8 +1,10 @@
 """The steps of ``bench/vpr_compare.py`` (its docstring has the protocol): the frames of each role, the
 baselines trained or read back from the cache, every method's descriptions and searches timed, the
-metrics and PR figure of each setting, and the report.
+metrics and the two PR figures of each setting (ours: the queries against the database map; the
+paper's: every pair of the setting's queries among themselves), and the report.
 
-``run`` is the whole comparison, ``write_report`` its ``OUT.md`` and ``OUT.json``.
+``run`` is the whole comparison, ``write_report`` its ``OUT.md`` and ``OUT.json``. ``bench/figure7.py``
+runs it too, with a graph model it trains itself.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from vpr.baselines.protocol import (
 )
 from vpr.baselines.report import machine
 from vpr.models.pr_plot import plot_pr
-from vpr.runtime.metrics import PRCurve, evaluate_retrieval, top_k_scores
+from vpr.runtime.metrics import PairwisePR, PRCurve, evaluate_retrieval, pairwise_pr, pairwise_pr_scores, top_k_scores
 from vpr.runtime.readers import Dataset, open_dataset
 from vpr.runtime.readers.cli import comma_values
 
@@ -41,6 +43,16 @@ DATABASE = str(PAPER_DATABASE)
 QUERIES = tuple(str(t) for t in PAPER_SETTINGS.values())
 METHODS = ("dbow", "amosnet", "netvlad", "ours")
 KS = (1, 5, 10)
+#: The report's title (``write_report``; ``bench/figure7.py`` gives its own).
+TITLE = "Image baselines vs the graph model (paper sections 4.4-4.5, Figures 6-7)"
+#: File names of a setting's two PR figures in ``Options.figures``: ours (queries against the map) and the
+#: paper's (all pairs of the queries); ``{slug}`` is the query traversal's (``night-forward``).
+FIGURE_NAMES = ("{slug}.png", "{slug}-paper.png")
+#: Most points of a curve in the JSON (evenly along its path; the areas are the full curve's): an
+#: all-pairs curve has a point per distinct pair score, some 500,000 for 1,000 queries.
+JSON_CURVE_POINTS = 400
+#: Most points of a curve drawn in a figure.
+PLOT_CURVE_POINTS = 5000
 CACHE_VERSION = 1
 QUICK_PLACES = 4
 SHIPPED_MODEL_NOTE = (
@@ -72,6 +84,8 @@ class Options:
     places: int | None = None
     quick: bool = False
     quiet: bool = False
+    #: the two figures' file names of each setting (``FIGURE_NAMES``); without ``{slug}`` only one setting
+    figure_names: tuple[str, str] = FIGURE_NAMES
 
 
 @dataclass(frozen=True)
@@ -315,6 +329,71 @@ def method_result(
     }, curve
 
 
+def thin_curve(curve: PRCurve, max_points: int) -> PRCurve:
+    """The curve at no more than ``max_points`` points (about), spaced evenly along its path in the
+    (recall, precision) plane with the first and last kept, for a JSON file or a figure; its area and
+    summaries stay the full curve's."""
+    n = len(curve.recall)
+    if n <= max_points:
+        return curve
+    path = np.r_[0.0, np.cumsum(np.abs(np.diff(curve.recall)) + np.abs(np.diff(curve.precision)))]
+    keep = np.unique(np.r_[np.searchsorted(path, np.linspace(0.0, path[-1], max_points)).clip(0, n - 1), n - 1])
+    return replace(curve, precision=curve.precision[keep], recall=curve.recall[keep], thresholds=curve.thresholds[keep])
+
+
+def has_pairs(places: np.ndarray) -> bool:
+    """Whether some place has two of ``places``: the paper's protocol needs a same-place pair."""
+    return len(np.unique(places)) < len(places)
+
+
+def paper_curve(method: ImageDescriptor, query: np.ndarray, qp: np.ndarray) -> PairwisePR:
+    """The paper's protocol (section 4.2) within one setting's queries: every unordered pair of their
+    descriptors, same place positive, ranked by the Euclidean distance (``pairwise_pr``; for unit
+    descriptors the cosine's ranking) or, for a method with a score of its own (the bag of words' L1),
+    by that score of one query against the other (``pairwise_pr_scores`` of the queries' own index)."""
+    if method.metric == "cosine":
+        return pairwise_pr(query, qp)
+    return pairwise_pr_scores(method.index(query).scores(query), qp)
+
+
+def paper_result(curve: PairwisePR | None) -> dict:
+    """A method's fields of the paper's protocol (None where the queries hold no same-place pair)."""
+    if curve is None:
+        return {"paper_pr_auc": None, "paper_ap": None, "paper_recall@100%precision": None, "paper_pr_curve": None}
+    thin = thin_curve(curve, JSON_CURVE_POINTS)
+    return {
+        "paper_pr_auc": curve.auc,
+        "paper_ap": curve.average_precision,
+        "paper_recall@100%precision": curve.recall_at_100_precision,
+        "paper_pr_curve": {"recall": thin.recall.tolist(), "precision": thin.precision.tolist()},
+    }
+
+
+def figure_paths(opts: Options, q: Traversal) -> tuple[Path, Path]:
+    """Where a setting's two figures go: ours (map vs queries) and the paper's (all pairs)."""
+    ours, paper = (opts.figures / name.format(slug=q.slug) for name in opts.figure_names)
+    return ours, paper
+
+
+def plot_setting(
+    curves: dict[str, PRCurve], paper: dict[str, PairwisePR], q: Traversal, database: Traversal, n: int, opts: Options
+) -> tuple[Path, Path | None]:
+    """A setting's two figures, their titles naming the protocol; no paper figure without a same-place
+    pair among the queries."""
+    ours_path, paper_path = figure_paths(opts, q)
+    kind = q.kind(database)
+    title = f"ours: {n} queries {q} vs database {database} ({kind})\neach query's top-1 match (VPR-Bench)"
+    fig = plot_pr({k: thin_curve(c, PLOT_CURVE_POINTS) for k, c in curves.items()}, ours_path, title)
+    if not paper:
+        return fig, None
+    c = next(iter(paper.values()))
+    title = (
+        f"paper's: all {c.pairs} pairs among the {n} queries {q}, no map\n"
+        f"by distance (dbow: L1 score), same place positive: {100 * c.chance:.1f}% of pairs"
+    )
+    return fig, plot_pr({k: thin_curve(v, PLOT_CURVE_POINTS) for k, v in paper.items()}, paper_path, title)
+
+
 def relative(path: Path, start: Path) -> str:
     """``path`` relative to ``start`` where it is below it, else absolute."""
     try:
@@ -326,7 +405,8 @@ def relative(path: Path, start: Path) -> str:
 def evaluate_settings(
     methods: dict[str, ImageDescriptor], roles: Roles, database: Traversal, opts: Options
 ) -> list[dict]:
-    """Every setting's figures for every method, and its PR figure in ``opts.figures``."""
+    """Every setting's figures for every method under both protocols, and its two PR figures in
+    ``opts.figures``."""
     progress = not opts.quiet
     db_desc = describe_timed(methods, roles.database, f"database {database}", progress)
     dbp = roles.database.places()
@@ -334,17 +414,23 @@ def evaluate_settings(
     for q, frames in roles.queries.items():
         qdesc = describe_timed(methods, frames, f"queries {q}", progress)
         qp = frames.places()
-        results, curves = {}, {}
+        results, curves, paper = {}, {}, {}
         for name, m in methods.items():
             results[name], curves[name] = method_result(m, qdesc[name], qp, db_desc[name][0], dbp)
-        title = f"queries {q} vs database {database}\n{q.kind(database)}, {len(frames)} queries"
-        fig = plot_pr(curves, opts.figures / f"{q.slug}.png", title)
+            if has_pairs(qp):
+                paper[name] = paper_curve(m, qdesc[name][0], qp)
+            results[name] |= paper_result(paper.get(name))
+        fig, paper_fig = plot_setting(curves, paper, q, database, len(frames), opts)
+        first = next(iter(paper.values()), None)
         out.append(
             {
                 "queries": str(q),
                 "kind": q.kind(database),
                 "num_queries": len(frames),
                 "figure": relative(fig, opts.out.parent),
+                "paper_figure": relative(paper_fig, opts.out.parent) if paper_fig else None,
+                "pairs": first.pairs if first else len(qp) * (len(qp) - 1) // 2,
+                "positive_pairs": first.positives if first else 0,
                 "results": results,
             }
         )
@@ -360,6 +446,8 @@ def run(opts: Options, command: str) -> dict:
     ds = open_dataset(opts.dataset)
     database = Traversal.parse(opts.database)
     settings = [Traversal.parse(q) for q in comma_list(opts.queries, "queries")]
+    if len(settings) > 1 and not all("{slug}" in name for name in opts.figure_names):
+        raise ValueError(f"figure names {opts.figure_names} without {{slug}} fit one setting, got {len(settings)}")
     roles = select_roles(ds, database, settings, opts.split, opts.split_seed, n_places)
     cv2.setNumThreads(1)
     methods, docs = train_baselines(
@@ -403,11 +491,15 @@ def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
 
-def _summary(result: dict) -> list[str]:
-    """The report's head: the command, the split and the Recall@1 table."""
+def _auc(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def _summary(result: dict, title: str = TITLE) -> list[str]:
+    """The report's head: the command, the split, the Recall@1 table and the PR areas of both protocols."""
     sp = result["split"]
     lines = [
-        "# Image baselines vs the graph model (paper sections 4.4-4.5, Figures 6-7)",
+        f"# {title}",
         "",
         "```sh",
         result["command"],
@@ -432,25 +524,58 @@ def _summary(result: dict) -> list[str]:
     for n in result["methods"]:
         cells = [_pct(s["results"][n]["recall@1"]) for s in result["settings"]]
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## PR AUC per setting: ours / the paper's",
+        "",
+        "Ours: each query's top-1 match in the database map, its score against its correctness (VPR-Bench, "
+        "what a user matching queries against a map gets). The paper's (its section 4.2): every pair of "
+        "the setting's queries among themselves, ranked by the Euclidean distance of their descriptors "
+        "(dbow: its L1 score), a pair of the same place positive; no map. The two areas are on different "
+        "scales: the paper's chance level is the share of same-place pairs (in each setting's section).",
+        "",
+        "| method | " + " | ".join(f"{s['queries']} ({s['kind']})" for s in result["settings"]) + " |",
+        "|---|" + "---|" * len(result["settings"]),
+    ]
+    for n in result["methods"]:
+        rs = [s["results"][n] for s in result["settings"]]
+        cells = [f"{_auc(r['pr_auc'])} / {_auc(r.get('paper_pr_auc'))}" for r in rs]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
     return lines
 
 
 def _setting_table(result: dict, s: dict) -> list[str]:
-    """One setting's section: its figure and every method's row."""
+    """One setting's section: its two figures and every method's row."""
+    pairs = s.get("pairs")
+    paper = s.get("paper_figure")
     lines = [
         "",
         f"## {s['queries']} against {result['database']} ({s['kind']}, {s['num_queries']} queries)",
         "",
-        f"![PR curves]({s['figure']})",
+        f"![PR curves, queries against the map]({s['figure']})"
+        + (f" ![PR curves, all pairs of the queries (the paper's)]({paper})" if paper else ""),
         "",
-        "| method | R@1 % | R@5 % | R@10 % | PR AUC | R@100%P % | floats | bytes | ms/query (describe + search) |",
-        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    if pairs is not None and paper:
+        share = s["positive_pairs"] / pairs
+        lines += [
+            f"All pairs (the paper's protocol): {s['positive_pairs']} of the {pairs} pairs of queries show one "
+            f"place (chance precision {100 * share:.2f}%).",
+            "",
+        ]
+    elif pairs is not None:
+        lines += ["All pairs (the paper's protocol): no place has two queries, so no paper figure.", ""]
+    lines += [
+        "| method | R@1 % | R@5 % | R@10 % | PR AUC | R@100%P % | paper PR AUC (all pairs) | paper AP "
+        "| floats | bytes | ms/query (describe + search) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for n in result["methods"]:
         r = s["results"][n]
         lines.append(
             f"| {n} | {_pct(r['recall@1'])} | {_pct(r['recall@5'])} | {_pct(r['recall@10'])} "
-            f"| {r['pr_auc']:.3f} | {_pct(r['recall@100%precision'])} | {r['descriptor_floats']:.0f} "
+            f"| {r['pr_auc']:.3f} | {_pct(r['recall@100%precision'])} "
+            f"| {_auc(r.get('paper_pr_auc'))} | {_auc(r.get('paper_ap'))} | {r['descriptor_floats']:.0f} "
             f"| {r['descriptor_bytes']:.0f} | {r['query_ms_median']:.2f} "
             f"({r['describe_ms_median']:.2f} + {r['search_ms_median']:.2f}) |"
         )
@@ -466,10 +591,10 @@ def _training(m: dict) -> str:
     return how + (", cached" if train["reused"] else "")
 
 
-def write_report(result: dict, out: Path) -> tuple[Path, Path]:
-    """``OUT.md`` and ``OUT.json`` of a run."""
+def write_report(result: dict, out: Path, title: str = TITLE) -> tuple[Path, Path]:
+    """``OUT.md`` (headed ``title``) and ``OUT.json`` of a run."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    lines = _summary(result)
+    lines = _summary(result, title)
     for s in result["settings"]:
         lines += _setting_table(result, s)
     lines += ["", "## Methods", "", "| method | ranking | training | config |", "|---|---|---|---|"]

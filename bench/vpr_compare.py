@@ -52,8 +52,26 @@ resize and forward, segmentation + graph + embedding) plus searching the databas
 ``OPENBLAS_NUM_THREADS`` / ``OMP_NUM_THREADS``, hence the 1s in the command. Training time: wall time of
 ``fit`` with ``--threads`` torch threads (read back from the cache on a re-run).
 
-Outputs: ``OUT.md`` (the command at the top, then the tables), ``OUT.json``, and one PNG per setting in
-``--figures`` with every method's PR curve. Trained baselines are cached in ``--work``, keyed by the
+Two precision-recall protocols per setting, from the same descriptors:
+
+- ours (above; ``SLUG.png``): queries against the database map, each query's top-1 score against its
+  correctness (``vpr.runtime.metrics.pr_curve``): what a user who matches queries against a map gets.
+- the paper's (its section 4.2; ``SLUG-paper.png``, the ``paper PR AUC (all pairs)`` and ``paper AP``
+  columns, ``paper_*`` in the JSON): every unordered pair of the setting's queries among themselves
+  (no database), ranked by the Euclidean distance of their descriptors (``dbow``: its L1 score of one
+  query against the other), a pair of the same place positive (``vpr.runtime.metrics.pairwise_pr``);
+  area by trapezoids as ours, and the average precision (step sum). Its chance precision is the share
+  of same-place pairs (in each setting's section), so its areas are not on our scale; consecutive frames
+  of one place make many easy positive pairs. A setting where no place has two queries has no paper
+  figure (its cells are ``-``).
+
+Run on a ``paper``-preset world (the default command at the top), each of Figure 6's settings gets both
+forms (``night-forward.png`` and ``night-forward-paper.png``, ...); ``bench/figure7.py`` runs the same
+comparison for Figure 7 (trained on the AirSim world's downward view, forward queries).
+
+Outputs: ``OUT.md`` (the command at the top, then the tables), ``OUT.json``, and two PNGs per setting in
+``--figures`` with every method's PR curve under each protocol (the JSON keeps each all-pairs curve at
+some 400 points along it; the areas are the full curve's). Trained baselines are cached in ``--work``, keyed by the
 method's config and the exact training frames, and reused by a re-run. ``--quick`` is a smoke run:
 tiny vocabulary, one epoch at 64x48, only the first ``--places`` (default 4) places. ``--places N`` alone
 keeps the full configs on a small world: every role's frames of the N lowest place ids.

@@ -189,3 +189,81 @@ def match_probability(similarity: np.ndarray | float, a: float, b: float) -> np.
     """The calibrated match score of ``fit_match_calibration``: in (0, 1), increasing in similarity
     when ``a > 0``."""
     return 1.0 / (1.0 + np.exp(-(a * np.asarray(similarity, np.float64) + b)))
+
+
+# ------------------------------------------------------------------------------------------ all pairs
+
+
+@dataclass(frozen=True)
+class PairwisePR(PRCurve):
+    """The paper's precision-recall (its section 4.2, ``pairwise_pr``): every unordered pair of one set of
+    items, a pair accepted when it scores at least the threshold, a true positive when its two items show
+    the same place. ``thresholds`` are the pair scores (``-distance`` for ``pairwise_pr``); ``auc`` is the
+    trapezoid area over recall as ``pr_curve``'s, ``average_precision`` the step sum
+    ``sum (R_k - R_{k-1}) P_k`` over the distinct thresholds; ``positives`` of the ``pairs`` are same-place
+    pairs (``chance`` is the precision of accepting every pair)."""
+
+    average_precision: float
+    positives: int
+    pairs: int
+
+    @property
+    def chance(self) -> float:
+        return self.positives / self.pairs
+
+
+def pairwise_pr_scores(scores: np.ndarray, places: np.ndarray) -> PairwisePR:
+    """The paper's PR curve of a set of ``N`` items from their pair scores ``scores`` [N, N] (higher: more
+    alike; only the pairs ``i < j`` above the diagonal are read, so a method whose score is not symmetric is
+    taken as it scores item ``i`` against ``j``) and their place ids ``places`` [N].
+
+    Every unordered pair is one prediction, ranked by its score, positive when both items show the same
+    place: ``pr_curve`` over the pairs, with the same-place pairs as the ones that have a match. One sort
+    of the ``N (N - 1) / 2`` scores: 2,000 items are 2M pairs (some 100 MB while sorting)."""
+    s = np.asarray(scores)
+    p = np.asarray(places).ravel()
+    if s.ndim != 2 or s.shape != (len(p), len(p)):
+        raise ValueError(f"pair scores must be (N, N) for N = {len(p)} places, got {s.shape}")
+    if len(p) < 2:
+        raise ValueError(f"all-pairs precision-recall needs at least 2 items, got {len(p)}")
+    i, j = np.triu_indices(len(p), 1)
+    score = s[i, j].astype(np.float64)
+    if not np.all(np.isfinite(score)):
+        raise ValueError("pair scores must be finite")
+    same = p[i] == p[j]
+    del i, j
+    if not same.any():
+        raise ValueError("all-pairs precision-recall needs two items of one place; every place here has one item")
+    curve = pr_curve(score, same, same)
+    ap = float(np.sum(np.diff(curve.recall) * curve.precision[1:]))
+    return PairwisePR(
+        curve.precision,
+        curve.recall,
+        curve.thresholds,
+        curve.auc,
+        curve.recall_at_100_precision,
+        average_precision=ap,
+        positives=int(same.sum()),
+        pairs=len(same),
+    )
+
+
+def euclidean_distances(x: np.ndarray) -> np.ndarray:
+    """[N, N] Euclidean distances between the rows of ``x`` [N, D] (float64; the squared distance is
+    ``|a|^2 + |b|^2 - 2 a.b``, clipped at 0, so a zero diagonal and exact distances of integer rows)."""
+    x = np.asarray(x, np.float64)
+    if x.ndim != 2:
+        raise ValueError(f"embeddings must be (N, D), got {x.shape}")
+    sq = np.einsum("ij,ij->i", x, x)
+    d2 = sq[:, None] + sq[None, :] - 2.0 * (x @ x.T)
+    np.maximum(d2, 0.0, out=d2)
+    np.fill_diagonal(d2, 0.0)
+    return np.sqrt(d2, out=d2)
+
+
+def pairwise_pr(embeddings: np.ndarray, places: np.ndarray) -> PairwisePR:
+    """The paper's protocol (section 4.2): the Euclidean distance of every two embeddings [N, D] of one
+    test set, pairs of the same place positive, the nearer pairs accepted first
+    (``pairwise_pr_scores`` of ``-distance``: thresholds are negated distances). For unit embeddings the
+    ranking is the cosine's (``d^2 = 2 - 2 cos``)."""
+    return pairwise_pr_scores(-euclidean_distances(embeddings), places)
