@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shlex
 import time
 from pathlib import Path
 
@@ -17,6 +18,17 @@ from pathlib import Path
 #: (``docs/default-model.md``; ``vpr.baselines.generalisation.training_seeds`` reads them from the recipe):
 #: a benchmark of unseen worlds refuses them.
 TRAINING_SEEDS = frozenset({0, 7, 31, 201, 202, 203, 204})
+
+
+#: Environment variables that set numpy's BLAS threads; ``command_line`` repeats them.
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def command_line(script: str, argv: list[str]) -> str:
+    """The command a benchmark report starts with: the thread variables set in this environment, then
+    ``python SCRIPT`` and the arguments, quoted for a shell."""
+    env = [f"{k}={os.environ[k]}" for k in THREAD_VARIABLES if k in os.environ]
+    return " ".join([*env, "python", script, shlex.join(argv)])
 
 
 def fmt(v: object) -> str:

@@ -42,19 +42,15 @@ is a smoke run: ``vpr_compare``'s tiny configs (one epoch at 64x48, a small voca
 from __future__ import annotations
 
 import argparse
-import os
-import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from vpr.baselines.generalisation import System, parse_system
-from vpr.baselines.report import publish
+from vpr.baselines.report import command_line, publish
 from vpr.baselines.unseen import EVERY, METHODS, Options, plot, report, run
 
 PROG = "baselines_unseen"
-#: Environment variables that set numpy's BLAS threads; the command written to the report repeats them.
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -96,8 +92,7 @@ def systems_of(args: argparse.Namespace) -> tuple[System, ...]:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    env = [f"{k}={os.environ[k]}" for k in THREAD_VARIABLES if k in os.environ]
-    command = " ".join([*env, "python bench/baselines_unseen.py", shlex.join(argv)])
+    command = command_line("bench/baselines_unseen.py", argv)
     try:
         opts = Options(
             worlds=tuple(args.worlds),

@@ -46,18 +46,15 @@ The steps are ``vpr.baselines.figure7``'s (``run``, then ``write_report``); the 
 from __future__ import annotations
 
 import argparse
-import os
-import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from vpr.baselines.figure7 import Figure7Options, run, write_report
+from vpr.baselines.report import command_line
 from vpr.models.train import TrainConfig
 
 PROG = "figure7"
-#: Environment variables that set numpy's BLAS threads; the command written to the report repeats them.
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -102,8 +99,7 @@ def options(args: argparse.Namespace) -> Figure7Options:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    env = [f"{k}={os.environ[k]}" for k in THREAD_VARIABLES if k in os.environ]
-    command = " ".join([*env, "python", "bench/figure7.py", shlex.join(argv)])
+    command = command_line("bench/figure7.py", argv)
     try:
         opts = options(args)
         result = run(opts, command)

@@ -83,18 +83,15 @@ The steps are ``vpr.baselines.compare``'s (``run``, then ``write_report``); the 
 from __future__ import annotations
 
 import argparse
-import os
-import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from vpr.baselines.compare import DATABASE, METHODS, QUERIES, QUICK_PLACES, Options, run, write_report
 from vpr.baselines.protocol import SPLITS
+from vpr.baselines.report import command_line
 
 PROG = "vpr_compare"
-#: Environment variables that set numpy's BLAS threads; the command written to the report repeats them.
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -127,8 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     opts = Options(**vars(build_parser().parse_args(argv)))
-    env = [f"{k}={os.environ[k]}" for k in THREAD_VARIABLES if k in os.environ]
-    command = " ".join([*env, "python", "bench/vpr_compare.py", shlex.join(argv)])
+    command = command_line("bench/vpr_compare.py", argv)
     try:
         result = run(opts, command)
     except (ValueError, FileNotFoundError) as exc:
