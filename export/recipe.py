@@ -11,7 +11,8 @@ interrupted run resumes; ``--force`` redoes everything):
    demo world.
 2. ``train_default_segmenter``: the segmenter on every ``seg_every``-th frame of the training worlds
    (RGB-D input, its appearance augmentation), exported to ONNX; then ``finetune_default_segmenter``:
-   that one fine-tuned (``seg_finetune``, on every ``seg_finetune_every``-th frame), the shipped one.
+   that one fine-tuned by each of ``seg_finetunes`` in turn (a config and a frame step each), the last
+   the shipped one.
 3. ``build_training_graphs``: one graph file per training world, of the shipped (fine-tuned) segmenter's
    labels, the labels the model will see at run time.
 4. ``train_default_model``: the graph model on all of them (places kept apart per world), exported
@@ -71,11 +72,11 @@ class Recipe:
     demo_condition: str = "day"
     seg_every: int = 5  # the segmenter holds its training frames in memory: every 5th frame only
     seg: SegTrainConfig = field(default_factory=lambda: SegTrainConfig(input="rgbd", epochs=5, threads=1))
-    #: the shipped segmenter: ``seg``'s fine-tuned on every ``seg_finetune_every``-th frame (None: ``seg``'s)
-    seg_finetune: SegTrainConfig | None = field(
-        default_factory=lambda: SegTrainConfig(input="rgbd", epochs=3, lr=5e-4, threads=1)
+    #: the shipped segmenter: ``seg``'s fine-tuned by each ``(config, every)`` in turn, each from the one
+    #: before, on every ``every``-th frame (empty: ``seg``'s)
+    seg_finetunes: tuple[tuple[SegTrainConfig, int], ...] = field(
+        default_factory=lambda: ((SegTrainConfig(input="rgbd", epochs=3, lr=5e-4, threads=1), 4),)
     )
-    seg_finetune_every: int = 4
     features: str = "full"
     train: TrainConfig = field(
         default_factory=lambda: TrainConfig(epochs=30, patience=6, node_drop=0.1, scale_jitter=0.05, turn_deg=30.0)
@@ -129,14 +130,25 @@ def _train_and_export_segmenter(
 def finetune_default_segmenter(
     recipe: Recipe, worlds: list[Path], work: Path, force: bool = False, progress: bool = True
 ) -> Path | None:
-    """``seg_finetune``: the first segmenter (``work/seg``) fine-tuned and exported:
-    ``work/segmenter-finetuned.onnx`` (None without ``seg_finetune``)."""
-    if recipe.seg_finetune is None:
-        return None
-    cfg = replace(recipe.seg_finetune, init=str(work / "seg" / "checkpoint.pt"))
-    every = recipe.seg_finetune_every
-    make = partial(_train_and_export_segmenter, worlds, work / "seg-finetune", cfg, every, progress=progress)
-    return _unless_done(work / "segmenter-finetuned.onnx", force, make)
+    """``seg_finetunes`` in turn: the first segmenter (``work/seg``) fine-tuned (``work/seg-finetune``,
+    ``work/seg-finetune2``, ...), each from the checkpoint before, and exported
+    (``work/segmenter-finetuned.onnx``, ``segmenter-finetuned2.onnx``, ...). Returns the last one, the
+    shipped segmenter (None without fine-tunes)."""
+    init, onnx = work / "seg", None
+    for i, (cfg, every) in enumerate(recipe.seg_finetunes, 1):
+        suffix = "" if i == 1 else str(i)
+        run = work / f"seg-finetune{suffix}"
+        make = partial(
+            _train_and_export_segmenter,
+            worlds,
+            run,
+            replace(cfg, init=str(init / "checkpoint.pt")),
+            every,
+            progress=progress,
+        )
+        onnx = _unless_done(work / f"segmenter-finetuned{suffix}.onnx", force, make)
+        init = run
+    return onnx
 
 
 def build_training_graphs(

@@ -17,6 +17,7 @@ from vpr.sim.config import preset
 
 
 def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
+    from vpr.models.seg_checkpoint import load_segmenter
     from vpr.runtime.embedder import Embedder
     from vpr.runtime.graph_dataset import GraphDataset
     from vpr.runtime.placedb import PlaceDB
@@ -33,8 +34,10 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
         demo_condition="night",
         seg_every=2,
         seg=SegTrainConfig(input="rgbd", epochs=1, batch_size=4, val_frames=8, threads=1),
-        seg_finetune=SegTrainConfig(input="rgbd", epochs=1, batch_size=4, val_frames=8, lr=1e-4, threads=1),
-        seg_finetune_every=3,
+        seg_finetunes=(
+            (SegTrainConfig(input="rgbd", epochs=1, batch_size=4, val_frames=8, lr=1e-4, threads=1), 3),
+            (SegTrainConfig(input="rgbd", epochs=1, batch_size=4, val_frames=8, lr=5e-5, threads=1), 2),
+        ),
         train=TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=2, patience=2, node_drop=0.1),
         workers=1,
     )
@@ -56,7 +59,11 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
         "calibration",
         "demo database",
     }
-    assert seg.info.model_id == Segmenter(tmp_path / "work" / "segmenter-finetuned.onnx").info.model_id  # shipped
+    # the second fine-tune, from the first one's weights, is the shipped segmenter
+    first = Segmenter(tmp_path / "work" / "segmenter-finetuned.onnx").info.model_id
+    assert seg.info.model_id == Segmenter(tmp_path / "work" / "segmenter-finetuned2.onnx").info.model_id != first
+    _, tuned2 = load_segmenter(tmp_path / "work" / "seg-finetune2" / "checkpoint.pt")
+    assert tuned2["train_config"]["init"] == str(tmp_path / "work" / "seg-finetune" / "checkpoint.pt")
     graphs = sorted((tmp_path / "work" / "graphs").glob("*.npz"))
     assert graphs and all(GraphDataset.load(g).labels == f"segmenter {seg.info.model_id}" for g in graphs)
     assert [w["seed"] for w in log["recipe"]["train_worlds"]] == [61, 62]
