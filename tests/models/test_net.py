@@ -44,7 +44,7 @@ def _loss_and_grads(net, x, mask, adj):
     """A training step's loss (both heads), and the gradients of every weight and of the features."""
     x = x.clone().requires_grad_()
     emb, logp = net(x, mask, adj)
-    loss = (emb * torch.linspace(-1, 1, emb.shape[1])).sum() + logp[:, 0].sum()
+    loss = (emb * torch.linspace(-1, 1, emb.shape[1], dtype=emb.dtype)).sum() + logp[:, 0].sum()
     net.zero_grad()
     loss.backward()
     return emb.detach(), logp.detach(), [p.grad.clone() for p in net.parameters()], x.grad
@@ -52,17 +52,19 @@ def _loss_and_grads(net, x, mask, adj):
 
 def test_the_stacked_gsap_grus_train_as_each_pool_alone(make_batch, monkeypatch):
     """Training runs GSAP's three GRUs side by side (models/stacked_gru.py), the export each pool's own
-    forward: the same outputs and gradients."""
+    forward: the same outputs and gradients. In float64: in float32 on one thread the per-pool path's
+    gradient of the first GIN's eps is 20% off the float64 value (0.28 against 0.35; the stacked path's
+    is right), a sum that cancels, which is no property of the stacked GRU."""
     b = make_batch(9, [4, 11, 16, 0, 2, 9], kmax=16, f=9, p_edge=0.4)
+    x, mask, adj = b.x.double(), b.mask.double(), b.adj.double()
     torch.manual_seed(0)
-    net = GraphVPRNet(ModelConfig(in_channels=9, num_classes=4, kmax=16, hidden=16, gru_size=4, dropout=0.0)).train()
-    stacked = _loss_and_grads(net, b.x, b.mask, b.adj)
+    net = GraphVPRNet(ModelConfig(in_channels=9, num_classes=4, kmax=16, hidden=16, gru_size=4, dropout=0.0))
+    net = net.double().train()
+    stacked = _loss_and_grads(net, x, mask, adj)
     monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)  # the path the export traces
-    alone = _loss_and_grads(net, b.x, b.mask, b.adj)
-    for got, want in zip(stacked[:2], alone[:2], strict=True):
-        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
-    for got, want in zip(stacked[2] + [stacked[3]], alone[2] + [alone[3]], strict=True):
-        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+    alone = _loss_and_grads(net, x, mask, adj)
+    for got, want in zip([*stacked[:2], *stacked[2], stacked[3]], [*alone[:2], *alone[2], alone[3]], strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize("pooling", ["gsap", "add", "mean", "max", "set2set"])
