@@ -59,13 +59,20 @@ def searched_run(results: list[dict], row: str, pair: tuple[float, int], budget:
     return next((x for x in match if (x["lr"], x["hidden"]) == pair and x["budget"] == budget), None)
 
 
+def full_seed0(results: list[dict], row: str, pair: tuple[float, int], search_epochs: int, epochs: int) -> dict | None:
+    """The row's searched seed-0 run of ``pair`` when it stands for the full run: the searched runs had
+    a smaller budget (``search_epochs`` < ``epochs``) and it stopped early (the learning rate is constant,
+    so it is then the full run); else None."""
+    run = searched_run(results, row, pair, search_epochs) if search_epochs < epochs else None
+    return run if run is not None and run["converged"] else None
+
+
 def chosen_runs(results: list[dict], row: str, search_epochs: int, epochs: int) -> list[dict]:
-    """The runs that are the row's seeds, by seed: its chosen pair's runs of ``epochs``, and, when the
-    searched runs had fewer (``search_epochs``), the searched seed-0 run if it stopped early (the learning
-    rate is constant, so it is then the full run)."""
+    """The runs that are the row's seeds, by seed: its chosen pair's runs of ``epochs``, and the searched
+    seed-0 run where it stands for the full run (``full_seed0``)."""
     pair = best_pair(results, row, search_epochs)
     runs = [x for x in results if x["name"] == row and (x["lr"], x["hidden"]) == pair and x["budget"] == epochs]
-    if search_epochs < epochs and not any(x["seed"] == 0 for x in runs):
-        first = searched_run(results, row, pair, search_epochs)
-        runs += [first] if first is not None and first["converged"] else []
+    first = full_seed0(results, row, pair, search_epochs, epochs)
+    if first is not None and not any(x["seed"] == 0 for x in runs):
+        runs.append(first)
     return sorted(runs, key=lambda x: x["seed"])

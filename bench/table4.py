@@ -52,7 +52,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 from vpr.baselines.report import plot_per_epoch
-from vpr.baselines.table4 import PAPER, SEARCH, best_pair, chosen_runs, fmt, same_run, searched_run
+from vpr.baselines.table4 import PAPER, SEARCH, best_pair, chosen_runs, fmt, full_seed0, same_run
 from vpr.runtime.readers.cli import comma_values
 
 ROWS = {
@@ -174,7 +174,8 @@ def main() -> None:
             best = {r: best_pair(results, r, args.search_epochs) for r in rows}
             seeds = [job(r, s, "mixed", best[r]) for s in range(args.seeds) for r in rows]
             # a chosen pair's searched run that stopped early is its full run: it is the row's seed 0
-            seeds = [j for j in seeds if not (j[2] == 0 and _stopped_early(results, j[0], best[j[0]], args))]
+            full0 = {r: full_seed0(results, r, best[r], args.search_epochs, args.epochs) for r in rows}
+            seeds = [j for j in seeds if not (j[2] == 0 and full0[j[0]] is not None)]
             planned = len(results) + len(seeds)
             _run_all(pool, seeds, results, rows, args, planned)
         else:
@@ -183,12 +184,6 @@ def main() -> None:
             jobs += [job(r, s, "mixed") for s in range(1, args.seeds) for r in rows]
             _run_all(pool, jobs, results, rows, args, len(jobs))
     print(args.out.with_suffix(".md").read_text())
-
-
-def _stopped_early(results: list[dict], row: str, pair: tuple[float, int], args: argparse.Namespace) -> bool:
-    """Whether the row's searched seed-0 run of ``pair`` had a smaller budget and stopped early."""
-    run = searched_run(results, row, pair, args.search_epochs)
-    return args.search_epochs < args.epochs and run is not None and run["converged"]
 
 
 def _run_all(pool: object, jobs: list[tuple], results: list[dict], rows: list[str], args, planned: int) -> None:

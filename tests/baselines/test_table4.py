@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from vpr.baselines.table4 import SEARCH, best_pair, chosen_runs, fmt, same_run
+from vpr.baselines.table4 import SEARCH, best_pair, chosen_runs, fmt, full_seed0, same_run
 
 
 def run(seed: int, pair: tuple[float, int], budget: int, val: float = 0.5, converged: bool = True, **kw) -> dict:
@@ -35,6 +35,9 @@ def test_a_searched_run_that_stopped_early_is_the_rows_seed_0_and_one_cut_by_its
     # one budget for both: the searched seed-0 run of the chosen pair is the seed 0
     same = [run(0, a, 100, 0.9, converged=False), run(0, b, 100, 0.8), *seeds]
     assert [x["seed"] for x in chosen_runs(same, "gsap", 100, 100)] == [0, 1, 2]
+    # the rule bench/table4.py skips the seed-0 run by: only a smaller budget's run that stopped early
+    assert full_seed0(stopped, "gsap", a, 30, 100) is stopped[0]
+    assert full_seed0(cut, "gsap", a, 30, 100) is None and full_seed0(same, "gsap", a, 100, 100) is None
 
 
 def test_runs_of_another_budget_are_other_runs_and_cells_read_as_percent():
