@@ -75,9 +75,19 @@ def traversal(ds: Dataset, index: int) -> str:
     return names[0]
 
 
+def part(ds: Dataset, index: int, camera: str) -> Dataset:
+    """The frames of the world's traversal ``index`` seen from ``camera``."""
+    return ds.select(sequences={traversal(ds, index)}, cameras={camera})
+
+
 def map_part(ds: Dataset) -> Dataset:
     """The world's map: the ``MAP`` traversal's frames."""
-    return ds.select(sequences={traversal(ds, MAP[0])}, cameras={MAP[1]})
+    return part(ds, *MAP)
+
+
+def evaluation_parts(ds: Dataset) -> dict[str, Dataset]:
+    """The world's map and the frames of each of ``ROWS``, by name (``map`` first)."""
+    return {name: part(ds, t, cam) for name, (t, cam) in {"map": MAP, **ROWS}.items()}
 
 
 def open_systems(systems: list[System]) -> tuple[dict[str, Embedder], dict[Path, Segmenter]]:
@@ -133,13 +143,12 @@ def run_world(
     emb: dict[tuple[str, str, str], np.ndarray] = {}
     places: dict[str, np.ndarray] = {}
     confusions: dict[tuple[Path, str], np.ndarray] = {}
-    for name, (t, cam) in {"map": MAP, **ROWS}.items():
-        part = ds.select(sequences={traversal(ds, t)}, cameras={cam})
+    for name, frames in evaluation_parts(ds).items():
         graphs: dict[tuple[str, str], list] = {}
-        for frame in tqdm(part, total=len(part), desc=f"{Path(ds.root).name} {name}", disable=not progress):
+        for frame in tqdm(frames, total=len(frames), desc=f"{Path(ds.root).name} {name}", disable=not progress):
             for key, g in frame_graphs(frame, name, systems, embedders, segmenters, confusions).items():
                 graphs.setdefault(key, []).append(g)
-        places[name] = np.array([r.meta.place for r in part.records])
+        places[name] = np.array([r.meta.place for r in frames.records])
         for (sname, lname), gs in graphs.items():
             emb[(name, sname, lname)] = embedders[sname].embed(gs)
     rows = []

@@ -29,11 +29,12 @@ from vpr.baselines.generalisation import (
     MAP,
     ROWS,
     System,
+    evaluation_parts,
+    map_part,
     open_systems,
     run_world,
     summarise,
     training_seeds,
-    traversal,
 )
 from vpr.baselines.protocol import FrameList
 from vpr.baselines.report import head, machine
@@ -191,13 +192,6 @@ def train_baselines(
 # ------------------------------------------------------------------------------------------ evaluation
 
 
-def evaluation_parts(ds: Dataset) -> dict[str, Dataset]:
-    """The world's map (``MAP``) and the frames of each of ``ROWS``, by name (``map`` first)."""
-    return {
-        name: ds.select(sequences={traversal(ds, t)}, cameras={cam}) for name, (t, cam) in {"map": MAP, **ROWS}.items()
-    }
-
-
 def describe_part(
     methods: dict[str, ImageDescriptor], part: Dataset, what: str, progress: bool
 ) -> dict[str, np.ndarray]:
@@ -266,7 +260,7 @@ def run(opts: Options) -> dict:
         rows += baseline_rows(ds, methods, opts.progress)
         if opts.systems:
             rows += run_world(ds, list(opts.systems), embedders, segmenters, opts.progress)[0]
-    map_places = [len({r.meta.place for r in evaluation_parts(w)["map"].records}) for w in worlds]
+    map_places = [len({r.meta.place for r in map_part(w).records}) for w in worlds]
     return {
         "train_worlds": [{"path": str(w.root), "seed": world_seed(w)} for w in train_worlds],
         "eval_worlds": [{"path": str(w.root), "seed": world_seed(w)} for w in worlds],
@@ -278,7 +272,7 @@ def run(opts: Options) -> dict:
         "machine": machine(),
         "minutes": (time.perf_counter() - t0) / 60,
         "chance": float(np.mean([1 / n for n in map_places])),
-        "map_frames": len(evaluation_parts(worlds[0])["map"]),
+        "map_frames": len(map_part(worlds[0])),
         "methods": docs,
         "systems": {
             s.name: {"model": embedders[s.name].model_id, "segmenter": segmenters[s.segmenter].info.model_id}
