@@ -15,7 +15,12 @@ the weights), the code version, the match-score calibration and the export's own
 
 At export: ``onnx.checker``, then a parity check of torch against onnxruntime on graphs of every size
 1..kmax (and, with ``--graphs``, on real graphs of the checkpoint's test split); the export fails if
-the embeddings differ by more than ``ExportConfig.parity_tolerance``. ``--int8`` quantises the weights
+the embeddings differ by more than ``ExportConfig.parity_tolerance``, except on graphs whose difference
+is proven to be a near-tie of GSAP scores (``explain_by_a_near_tie``): two nodes whose sort keys are a
+few float32 steps apart, which torch and onnxruntime round differently and so feed the order-sensitive
+GRU in the other order (both orders are right; the graph is on the edge between them). Such graphs may
+make up at most ``ExportConfig.parity_max_tie_share`` of each check set; the report counts them.
+``--int8`` quantises the weights
 dynamically (onnxruntime, per tensor) and refuses to write the file if the embedding cosine to fp32
 falls below ``ExportConfig.min_int8_cosine`` on any parity graph.
 
@@ -30,7 +35,8 @@ import argparse
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -68,6 +74,11 @@ class ExportConfig:
     log_probs: bool = False  # also output the class log-probabilities
     int8: bool = False
     parity_tolerance: float = 1e-4  # max |torch - onnxruntime| over the embeddings
+    # a graph above the tolerance passes if swapping two GSAP nodes whose sort keys differ by at most
+    # parity_tie_gap (relative to the largest key of that graph and unit) makes torch agree with onnxruntime
+    parity_tie_gap: float = 1e-5
+    parity_max_tie_share: float = 0.01  # of each check set's graphs
+    parity_max_swaps: int = 8  # near-tied pairs tried per graph, closest first
     min_int8_cosine: float = 0.99  # refuse an int8 model whose embeddings drift further
     parity_seed: int = 0
 
@@ -84,6 +95,8 @@ class ExportReport:
     bytes: int
     parity_max_abs: float  # torch vs onnxruntime (fp32), synthetic graphs of 1..kmax nodes
     parity_real_max_abs: float | None  # same on real test graphs (with ``graphs``)
+    parity_near_ties: int  # graphs above the tolerance explained by a near-tie of GSAP scores
+    parity_near_tie_max_abs: float | None  # their largest difference (None without any)
     int8: bool
     int8_min_cosine: float | None
     int8_mean_cosine: float | None
@@ -206,12 +219,8 @@ def export_model(
         export_onnx(ExportedNet(net, cfg.log_probs).eval(), raw, kmax, in_ch, cfg)
         onnx.checker.check_model(onnx.load(str(raw)))
         fp32 = open_session(raw, threads=1)
-        parity = [float(np.abs(run_embeddings(fp32, g) - _run_torch(net, g)).max()) for g in checks_on]
-        if not max(parity) <= cfg.parity_tolerance:
-            raise ValueError(
-                f"export parity check failed: torch and onnxruntime embeddings differ by {max(parity):.2e} "
-                f"(> {cfg.parity_tolerance:.0e}); nothing written"
-            )
+        results = [check_parity(net, fp32, g, cfg) for g in checks_on]
+        parity, ties = [r[0] for r in results], [d for r in results for d in r[1]]
         final, cos = raw, None
         if cfg.int8:
             final = Path(tmp_dir) / "int8.onnx"
@@ -220,6 +229,8 @@ def export_model(
         checks = {
             "parity_max_abs": parity[0],
             "parity_real_max_abs": parity[1] if real is not None else None,
+            "parity_near_ties": len(ties),
+            "parity_near_tie_max_abs": max(ties) if ties else None,
             "int8_min_cosine": float(cos.min()) if cos is not None else None,
             "int8_mean_cosine": float(cos.mean()) if cos is not None else None,
         }
@@ -228,6 +239,97 @@ def export_model(
     return ExportReport(
         kmax=kmax, embedding_dim=net.config.embedding_dim, int8=cfg.int8, calibration=calibration, **checks, **facts
     )
+
+
+def check_parity(net: nn.Module, sess, inputs: dict[str, np.ndarray], cfg: ExportConfig) -> tuple[float, list[float]]:
+    """torch against onnxruntime on padded ``inputs``: the largest difference over the graphs within
+    ``cfg.parity_tolerance``, and the differences of the graphs above it that a near-tie explains.
+    ``ValueError`` (nothing is written) for a graph above the tolerance that no near-tie explains, or
+    for more near-tie graphs than ``cfg.parity_max_tie_share`` of ``inputs``."""
+    got, ref = run_embeddings(sess, inputs), _run_torch(net, inputs)
+    diff = np.abs(got - ref).max(axis=1)
+    ties = []
+    for i in np.flatnonzero(~(diff <= cfg.parity_tolerance)):
+        one = {k: v[i : i + 1] for k, v in inputs.items()}
+        if not explain_by_a_near_tie(net, one, got[i], cfg):
+            raise ValueError(
+                f"export parity check failed: torch and onnxruntime embeddings differ by {diff[i]:.2e} "
+                f"(> {cfg.parity_tolerance:.0e}) on graph {i} of {len(diff)}, and no near-tie of GSAP scores "
+                "explains it; nothing written"
+            )
+        ties.append(float(diff[i]))
+    if len(ties) > cfg.parity_max_tie_share * len(diff):
+        raise ValueError(
+            f"export parity check failed: {len(ties)} of {len(diff)} graphs differ by near-ties of GSAP scores "
+            f"(up to {max(ties):.2e}), more than the {cfg.parity_max_tie_share:.0%} allowed; nothing written"
+        )
+    within = diff[diff <= cfg.parity_tolerance]
+    return (float(within.max()) if within.size else 0.0), ties
+
+
+def explain_by_a_near_tie(net: nn.Module, graph: dict[str, np.ndarray], other: np.ndarray, cfg: ExportConfig) -> bool:
+    """Whether swapping two adjacent nodes of one GSAP unit's score order (``GSAP.sort_order``), whose
+    sort keys are within ``cfg.parity_tie_gap`` of each other, makes torch's embedding of the one-graph
+    batch ``graph`` agree with ``other`` (onnxruntime's) within ``cfg.parity_tolerance``. Tries the
+    ``cfg.parity_max_swaps`` closest pairs."""
+    for unit, pos in near_ties(net, graph, cfg.parity_tie_gap)[: cfg.parity_max_swaps]:
+        with _swapped(net.pools[unit], pos):
+            if np.abs(_run_torch(net, graph)[0] - other).max() <= cfg.parity_tolerance:
+                return True
+    return False
+
+
+def near_ties(net: nn.Module, graph: dict[str, np.ndarray], tie_gap: float) -> list[tuple[int, int]]:
+    """(unit, position) of every adjacent pair in a GSAP unit's score order of the one-graph batch
+    ``graph`` whose sort keys differ by at most ``tie_gap`` relative to that unit's largest key, closest
+    first. The key is the raw score, and for equal scores the tie-break projection (``GSAP.sort_order``);
+    pairs of nodes without edges are left out (both GRU inputs are zero rows)."""
+    pools = [p for p in getattr(net, "pools", []) if getattr(p, "order", None) == "score"]
+    seen: dict[int, tuple[torch.Tensor, ...]] = {}
+
+    def spy(unit, pool):
+        plain = pool.sort_order
+
+        def sort_order(x, raw, mask):
+            order = plain(x, raw, mask)
+            seen[unit] = (raw[0], (x @ pool.tiebreak)[0], order[0], int(mask[0].sum()))
+            return order
+
+        return sort_order
+
+    for unit, pool in enumerate(pools):
+        pool.sort_order = spy(unit, pool)
+    try:
+        _run_torch(net, graph)
+    finally:
+        for pool in pools:
+            del pool.sort_order
+    pairs = []
+    for unit, (raw, tb, order, n) in seen.items():
+        k, t = raw[order[:n]].double(), tb[order[:n]].double()
+        gap_raw = (k[:-1] - k[1:]).abs() / k.abs().max().clamp_min(1e-30)
+        gap_tb = (t[:-1] - t[1:]).abs() / t.abs().max().clamp_min(1e-30)
+        gap = torch.where(gap_raw > 0, gap_raw, gap_tb)
+        zero = (k[:-1] == 0) & (k[1:] == 0)  # nodes without edges: zero GRU inputs in either order
+        pairs += [(float(gap[p]), unit, p) for p in torch.nonzero((gap <= tie_gap) & ~zero).flatten().tolist()]
+    return [(unit, p) for _, unit, p in sorted(pairs)]
+
+
+@contextmanager
+def _swapped(pool: nn.Module, pos: int) -> Iterator[None]:
+    """``pool.sort_order`` with the nodes at ``pos`` and ``pos + 1`` of its order swapped."""
+    plain = pool.sort_order
+
+    def sort_order(x, raw, mask):
+        order = plain(x, raw, mask).clone()
+        order[:, [pos, pos + 1]] = order[:, [pos + 1, pos]]
+        return order
+
+    pool.sort_order = sort_order
+    try:
+        yield
+    finally:
+        del pool.sort_order
 
 
 def _int8_cosines(int8, fp32, inputs: list[dict[str, np.ndarray]], minimum: float) -> np.ndarray:

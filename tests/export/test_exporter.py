@@ -31,6 +31,7 @@ def test_metadata_carries_what_the_runtime_needs(tiny_model, tiny_checkpoint):
     assert "calibration" in info.raw and (info.calibration is None or info.calibration["a"] > 0)
     checks = info.raw["export_checks"]
     assert checks["parity_max_abs"] < 1e-4 and checks["parity_real_max_abs"] < 1e-4
+    assert checks["parity_near_ties"] == 0 and checks["parity_near_tie_max_abs"] is None
 
 
 def test_graph_is_opset_17_plus_with_a_native_gru(tiny_model):
@@ -131,3 +132,61 @@ def test_the_runtime_gives_the_model_what_training_gave_it(tiny_model, tiny_chec
     runtime = Embedder(tiny_model).pad([gd[int(i)] for i in idx])
     for name, t in (("features", x), ("mask", m), ("adjacency", a)):
         assert runtime[name].dtype == np.float32 and np.array_equal(runtime[name], t.numpy()), name
+
+
+class _OtherOrder:
+    """A stand-in for an onnxruntime session: torch's embeddings, except that graph ``graph`` is
+    embedded with the nodes at ``pos`` and ``pos + 1`` of GSAP unit ``unit``'s order swapped (what the
+    other backend does when it rounds a near-tie the other way), or shifted by ``shift``."""
+
+    def __init__(self, net, graph: int, unit: int = 0, pos: int = 0, shift: float = 0.0):
+        self.net, self.graph, self.unit, self.pos, self.shift = net, graph, unit, pos, shift
+
+    def run(self, names, inputs):
+        from vpr.export.exporter import _run_torch, _swapped
+
+        out = _run_torch(self.net, inputs)
+        if self.graph < len(out):
+            one = {k: v[self.graph : self.graph + 1] for k, v in inputs.items()}
+            with _swapped(self.net.pools[self.unit], self.pos):
+                out[self.graph] = _run_torch(self.net, one)[0] + self.shift
+        return [out]
+
+
+def _tie_case(tiny_checkpoint):
+    """The tiny model, its parity graphs, and the closest pair of graph 29's GSAP orders (unit,
+    position), whose swap moves the embedding above the tolerance."""
+    from vpr.export.exporter import _run_torch, _swapped, near_ties
+
+    net, _ = load_checkpoint(tiny_checkpoint)
+    g = parity_graphs(50, net.config.in_channels, seed=5)
+    one = {k: v[29:30] for k, v in g.items()}
+    unit, pos = near_ties(net, one, 10.0)[0]  # every adjacent pair counts as tied at 10
+    plain = _run_torch(net, one)
+    with _swapped(net.pools[unit], pos):
+        moved = np.abs(_run_torch(net, one) - plain).max()
+    assert moved > 1e-3  # the GRU is order-sensitive: a swap is visible above the tolerance
+    return net, g, unit, pos
+
+
+def test_parity_accepts_a_proven_near_tie_and_nothing_else(tiny_checkpoint):
+    from vpr.export.exporter import check_parity, near_ties
+
+    net, g, unit, pos = _tie_case(tiny_checkpoint)
+    loose = ExportConfig(parity_tie_gap=10.0, parity_max_tie_share=0.05)
+    within, ties = check_parity(net, _OtherOrder(net, 29, unit, pos), g, loose)
+    assert within < 1e-6 and len(ties) == 1 and ties[0] > 1e-3
+    # the same difference without a near-tie of the scores (the tiny model's keys are far apart)
+    one = {k: v[29:30] for k, v in g.items()}
+    assert (unit, pos) not in near_ties(net, one, 1e-9)
+    with pytest.raises(ValueError, match="no near-tie of GSAP scores explains it"):
+        check_parity(net, _OtherOrder(net, 29, unit, pos), g, ExportConfig(parity_tie_gap=1e-9))
+    # a difference that no swap explains
+    with pytest.raises(ValueError, match="graph 29 of 50"):
+        check_parity(net, _OtherOrder(net, 29, unit, pos, shift=1e-2), g, loose)
+    # more near-tie graphs than the share allows
+    with pytest.raises(ValueError, match="1 of 50 graphs differ by near-ties"):
+        check_parity(net, _OtherOrder(net, 29, unit, pos), g, ExportConfig(parity_tie_gap=10.0))
+    # a session that agrees: no ties, and the model is left as it was
+    within, ties = check_parity(net, _OtherOrder(net, 99), g, loose)
+    assert within < 1e-6 and ties == [] and "sort_order" not in vars(net.pools[unit])
