@@ -13,8 +13,9 @@ interrupted run resumes; ``--force`` redoes everything):
    (RGB-D input, its appearance augmentation), exported to ONNX; then ``finetune_default_segmenter``:
    that one fine-tuned by each of ``seg_finetunes`` in turn (a config and a frame step each), the last
    the shipped one.
-3. ``build_training_graphs``: one graph file per training world, of the shipped (fine-tuned) segmenter's
-   labels, the labels the model will see at run time.
+3. ``build_training_graphs``: one graph file per training world, of a fine-tuned segmenter's labels
+   (``graph_labels``: the first fine-tune's by default), so that the model learns on the kind of labels
+   it will see at run time.
 4. ``train_default_model``: the graph model on all of them (places kept apart per world), exported
    with the real-graph parity check and the match-score calibration.
 5. ``calibrate_default``: the verified-match confidence (``vpr-calibrate``) on the calibration world.
@@ -75,13 +76,27 @@ class Recipe:
     #: the shipped segmenter: ``seg``'s fine-tuned by each ``(config, every)`` in turn, each from the one
     #: before, on every ``every``-th frame (empty: ``seg``'s)
     seg_finetunes: tuple[tuple[SegTrainConfig, int], ...] = field(
-        default_factory=lambda: ((SegTrainConfig(input="rgbd", epochs=3, lr=5e-4, threads=1), 4),)
+        default_factory=lambda: (
+            (SegTrainConfig(input="rgbd", epochs=3, lr=5e-4, threads=1), 4),
+            (SegTrainConfig(input="rgbd", epochs=4, lr=5e-4, threads=2), 2),
+        )
     )
+    #: which segmenter of the chain labels the graph model's training graphs: 0 ``seg``'s, i the i-th
+    #: fine-tune's, -1 the shipped one's. The shipped model was trained on the first fine-tune's graphs;
+    #: one trained on the second's measured no better on unseen worlds (``docs/default-model.md``).
+    graph_labels: int = 1
     features: str = "full"
     train: TrainConfig = field(
         default_factory=lambda: TrainConfig(epochs=30, patience=6, node_drop=0.1, scale_jitter=0.05, turn_deg=30.0)
     )
     workers: int | None = None  # processes for rendering and graphs (default: one per core)
+
+    def __post_init__(self) -> None:
+        if not -1 <= self.graph_labels <= len(self.seg_finetunes):
+            raise ValueError(
+                f"graph_labels must be -1 (the shipped segmenter) or 0..{len(self.seg_finetunes)} (the first "
+                f"segmenter or one of its fine-tunes), got {self.graph_labels}"
+            )
 
     def to_json(self) -> dict:
         return json.loads(json.dumps(asdict(self)))
@@ -129,12 +144,12 @@ def _train_and_export_segmenter(
 
 def finetune_default_segmenter(
     recipe: Recipe, worlds: list[Path], work: Path, force: bool = False, progress: bool = True
-) -> Path | None:
+) -> list[Path]:
     """``seg_finetunes`` in turn: the first segmenter (``work/seg``) fine-tuned (``work/seg-finetune``,
     ``work/seg-finetune2``, ...), each from the checkpoint before, and exported
-    (``work/segmenter-finetuned.onnx``, ``segmenter-finetuned2.onnx``, ...). Returns the last one, the
-    shipped segmenter (None without fine-tunes)."""
-    init, onnx = work / "seg", None
+    (``work/segmenter-finetuned.onnx``, ``segmenter-finetuned2.onnx``, ...). Returns them in that order;
+    the last is the shipped segmenter."""
+    init, done = work / "seg", []
     for i, (cfg, every) in enumerate(recipe.seg_finetunes, 1):
         suffix = "" if i == 1 else str(i)
         run = work / f"seg-finetune{suffix}"
@@ -146,9 +161,9 @@ def finetune_default_segmenter(
             every,
             progress=progress,
         )
-        onnx = _unless_done(work / f"segmenter-finetuned{suffix}.onnx", force, make)
+        done.append(_unless_done(work / f"segmenter-finetuned{suffix}.onnx", force, make))
         init = run
-    return onnx
+    return done
 
 
 def build_training_graphs(
@@ -215,8 +230,10 @@ def rebuild_defaults(
     tuned = step(
         "segmenter fine-tune", lambda: finetune_default_segmenter(recipe, worlds["train"], work, force, progress)
     )
-    seg = tuned or seg  # the shipped segmenter: the training graphs, calibration and the demo database use it
-    graphs = step("graphs", lambda: build_training_graphs(recipe, worlds["train"], seg, work, force, progress))
+    chain = [seg, *tuned]
+    seg = chain[-1]  # the shipped segmenter: calibration and the demo database use it
+    labeller = chain[recipe.graph_labels]
+    graphs = step("graphs", lambda: build_training_graphs(recipe, worlds["train"], labeller, work, force, progress))
     model = step("model", lambda: train_default_model(recipe, graphs, work, force, progress))
     model = step(
         "calibration", lambda: calibrate_default(recipe, model, seg, worlds["calibration"][0], work, force, progress)

@@ -65,9 +65,17 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
     _, tuned2 = load_segmenter(tmp_path / "work" / "seg-finetune2" / "checkpoint.pt")
     assert tuned2["train_config"]["init"] == str(tmp_path / "work" / "seg-finetune" / "checkpoint.pt")
     graphs = sorted((tmp_path / "work" / "graphs").glob("*.npz"))
-    assert graphs and all(GraphDataset.load(g).labels == f"segmenter {seg.info.model_id}" for g in graphs)
+    # the training graphs are of the first fine-tune's labels (Recipe.graph_labels = 1)
+    assert graphs and all(GraphDataset.load(g).labels == f"segmenter {first}" for g in graphs)
     assert [w["seed"] for w in log["recipe"]["train_worlds"]] == [61, 62]
     # A second run finds every step's output and redoes nothing.
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "work").glob("*.onnx")}
     rebuild_defaults(recipe, tmp_path / "work", progress=False)
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "work").glob("*.onnx")} == before
+
+
+def test_the_recipe_names_the_segmenters_it_can_label_graphs_with():
+    assert Recipe().graph_labels == 1 and len(Recipe().seg_finetunes) == 2
+    Recipe(graph_labels=-1)
+    with pytest.raises(ValueError, match=r"graph_labels must be -1 .* or 0\.\.2"):
+        Recipe(graph_labels=3)
