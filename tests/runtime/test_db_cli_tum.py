@@ -33,7 +33,8 @@ def test_a_night_recording_is_found_against_a_day_recordings_map(recordings, tmp
     m = json.loads(capsys.readouterr().out)
     assert m["truth"] == "pose" and m["queries"] == 8 and m["queries_left_out"] == 0
     # 8 queries of 4 places (chance 0.25), depth cut at 13.1 m by TUM's units: 0.875 with gvpr-00ad2bc4c117e14a,
-    # 0.625 with gvpr-88246d26c950f0eb, which is better on the 400 queries of bench/recordings.md (0.54 vs 0.50)
+    # 0.625 with gvpr-88246d26c950f0eb, which is better on the 400 queries of bench/recordings.md (0.54 vs 0.50);
+    # 0.75 with that model and seg-13553aa399d7accc
     assert m["recall@1"] >= 0.5
 
 
