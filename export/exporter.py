@@ -24,6 +24,10 @@ make up at most ``ExportConfig.parity_max_tie_share`` of each check set; the rep
 dynamically (onnxruntime, per tensor) and refuses to write the file if the embedding cosine to fp32
 falls below ``ExportConfig.min_int8_cosine`` on any parity graph.
 
+``--ensemble B.pt [C.pt ...]`` exports the checkpoint together with others of the same graph contract,
+classes and split (``vpr.models.ensemble``): one file whose embedding is the members' side by side, so
+that its cosine similarity is the mean of theirs, at one forward pass per member.
+
 ``vpr-export`` reads the checkpoint (``weights_only=True``) and hands the command line to the exporter
 of its ``format`` (``EXPORTERS``): this module's for a ``vpr-train`` checkpoint, ``vpr.export.segmenter``'s
 for a ``vpr-train-seg`` one (whose older checkpoints name it in ``kind``).
@@ -57,6 +61,7 @@ from vpr.export.onnx_file import (
 from vpr.export.segmenter import main as export_segmenter_main
 from vpr.models.checkpoint import CHECKPOINT_FORMAT, checkpoint_format, load_checkpoint, read_checkpoint
 from vpr.models.data import GraphSplit, PaddedSet
+from vpr.models.ensemble import EnsembleNet
 from vpr.models.seg_checkpoint import CHECKPOINT_KIND as SEGMENTER_CHECKPOINT
 from vpr.models.train import predict
 from vpr.runtime.embedder import MODEL_FORMAT, MODEL_FORMAT_VERSION, open_session
@@ -64,6 +69,8 @@ from vpr.runtime.graph_dataset import GraphDataset
 from vpr.runtime.metrics import fit_match_calibration, top_k
 
 INPUT_NAMES = ("features", "mask", "adjacency")
+#: what the members of an ensemble must share: the graph contract, the classes and the split
+ENSEMBLE_FIELDS = ("kmax", "feature_names", "graph_config", "classes", "class_to_place", "split_config")
 
 
 @dataclass(frozen=True)
@@ -196,20 +203,43 @@ def _metadata(ckpt: dict, mid: str, cfg: ExportConfig, extra: dict) -> dict:
     return metadata_head(MODEL_FORMAT, MODEL_FORMAT_VERSION, mid) | fields | extra
 
 
+def load_ensemble(checkpoints: Sequence[str | Path]) -> tuple[EnsembleNet, dict, list[dict]]:
+    """The ``EnsembleNet`` of ``vpr-train`` checkpoints, the first one's dict, and one record per member
+    (its model id and checkpoint). ``ValueError`` naming the field where a member differs from the first
+    in ``ENSEMBLE_FIELDS``."""
+    nets, ckpts = zip(*(load_checkpoint(c) for c in checkpoints), strict=True)
+    for path, other in zip(checkpoints[1:], ckpts[1:], strict=True):
+        for name in ENSEMBLE_FIELDS:
+            if other.get(name) != ckpts[0].get(name):
+                raise ValueError(
+                    f"{path} cannot join an ensemble with {checkpoints[0]}: its {name} differs (members must "
+                    f"share {', '.join(ENSEMBLE_FIELDS)})"
+                )
+    members = [
+        {"model_id": model_id(n.state_dict()), "checkpoint": str(c)} for n, c in zip(nets, checkpoints, strict=True)
+    ]
+    return EnsembleNet(list(nets)).eval(), ckpts[0], members
+
+
 def export_model(
     checkpoint: str | Path,
     out: str | Path,
     cfg: ExportConfig | None = None,
     graphs: str | Path | list[str | Path] | None = None,
+    ensemble: Sequence[str | Path] = (),
 ) -> ExportReport:
-    """Export ``checkpoint`` to ``out`` (written only once every check passed); returns the report."""
+    """Export ``checkpoint`` (with the checkpoints of ``ensemble``, as one ``EnsembleNet``) to ``out``
+    (written only once every check passed); returns the report."""
     import onnx
 
     cfg = cfg or ExportConfig()
     t0 = time.perf_counter()
     out = check_output(out)
     net, ckpt = load_checkpoint(checkpoint)
-    kmax, in_ch = ckpt["kmax"], net.config.in_channels
+    kmax, in_ch, dim, extra = ckpt["kmax"], net.config.in_channels, net.config.embedding_dim, {}
+    if ensemble:
+        net, ckpt, members = load_ensemble([checkpoint, *ensemble])
+        dim, extra = net.embedding_dim, {"embedding_dim": net.embedding_dim, "ensemble": members}
     mid = model_id(net.state_dict()) + ("-int8" if cfg.int8 else "")
     real, cal_sets = real_graphs(ckpt, graphs) if graphs is not None else (None, None)
     calibration = _calibrate(net, cal_sets) if cal_sets is not None else None
@@ -234,11 +264,10 @@ def export_model(
             "int8_min_cosine": float(cos.min()) if cos is not None else None,
             "int8_mean_cosine": float(cos.mean()) if cos is not None else None,
         }
-        write_metadata(final, out, _metadata(ckpt, mid, cfg, {"calibration": calibration, "export_checks": checks}))
+        extra |= {"calibration": calibration, "export_checks": checks}
+        write_metadata(final, out, _metadata(ckpt, mid, cfg, extra))
     facts = written(out, mid, cfg.opset, t0)
-    return ExportReport(
-        kmax=kmax, embedding_dim=net.config.embedding_dim, int8=cfg.int8, calibration=calibration, **checks, **facts
-    )
+    return ExportReport(kmax=kmax, embedding_dim=dim, int8=cfg.int8, calibration=calibration, **checks, **facts)
 
 
 def check_parity(net: nn.Module, sess, inputs: dict[str, np.ndarray], cfg: ExportConfig) -> tuple[float, list[float]]:
@@ -284,7 +313,7 @@ def near_ties(net: nn.Module, graph: dict[str, np.ndarray], tie_gap: float) -> l
     ``graph`` whose sort keys differ by at most ``tie_gap`` relative to that unit's largest key, closest
     first. The key is the raw score, and for equal scores the tie-break projection (``GSAP.sort_order``);
     pairs of nodes without edges are left out (both GRU inputs are zero rows)."""
-    pools = [p for p in getattr(net, "pools", []) if getattr(p, "order", None) == "score"]
+    pools = {u: p for u, p in enumerate(getattr(net, "pools", [])) if getattr(p, "order", None) == "score"}
     seen: dict[int, tuple[torch.Tensor, ...]] = {}
 
     def spy(unit, pool):
@@ -297,12 +326,12 @@ def near_ties(net: nn.Module, graph: dict[str, np.ndarray], tie_gap: float) -> l
 
         return sort_order
 
-    for unit, pool in enumerate(pools):
+    for unit, pool in pools.items():
         pool.sort_order = spy(unit, pool)
     try:
         _run_torch(net, graph)
     finally:
-        for pool in pools:
+        for pool in pools.values():
             del pool.sort_order
     pairs = []
     for unit, (raw, tb, order, n) in seen.items():
@@ -381,6 +410,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="the graph dataset(s) the checkpoint was trained on, in vpr-train's order: adds a parity check on "
         "real test graphs and calibrates the match score on the validation part",
     )
+    p.add_argument(
+        "--ensemble",
+        type=Path,
+        nargs="+",
+        default=[],
+        help="more vpr-train checkpoints of the same graphs, classes and split: one model whose embedding is "
+        "theirs and the checkpoint's side by side (similarity: the mean of theirs; one pass per member)",
+    )
     p.add_argument("--int8", action="store_true", help="dynamic int8 quantisation (refused below cosine 0.99)")
     p.add_argument("--log-probs", action="store_true", help="also output the class log-probabilities")
     p.add_argument("--opset", type=int, default=ExportConfig.opset, help="ONNX opset (17 or newer)")
@@ -395,7 +432,9 @@ def export_graph_model_main(argv: Sequence[str]) -> int:
     if args.opset < 17:
         p.error(f"--opset must be 17 or newer, got {args.opset}")
     cfg = ExportConfig(opset=args.opset, log_probs=args.log_probs, int8=args.int8)
-    return report_cli("vpr-export", lambda: export_model(args.checkpoint, args.out, cfg, args.graphs), args.json, 22)
+    return report_cli(
+        "vpr-export", lambda: export_model(args.checkpoint, args.out, cfg, args.graphs, args.ensemble), args.json, 22
+    )
 
 
 #: ``vpr-export``'s exporter of each checkpoint format (``checkpoint_format``); each takes the whole

@@ -190,3 +190,47 @@ def test_parity_accepts_a_proven_near_tie_and_nothing_else(tiny_checkpoint):
     # a session that agrees: no ties, and the model is left as it was
     within, ties = check_parity(net, _OtherOrder(net, 99), g, loose)
     assert within < 1e-6 and ties == [] and "sort_order" not in vars(net.pools[unit])
+
+
+def _perturbed(tiny_checkpoint, path, **changes):
+    """A copy of the tiny checkpoint with its weights moved by seeded noise (another member), and
+    ``changes`` to its other fields."""
+    ckpt = torch.load(tiny_checkpoint, map_location="cpu", weights_only=True)
+    g = torch.Generator().manual_seed(1)
+    ckpt["state_dict"] = {
+        k: v + 0.05 * torch.randn(v.shape, generator=g) if v.is_floating_point() else v
+        for k, v in ckpt["state_dict"].items()
+    }
+    torch.save(ckpt | changes, path)
+    return path
+
+
+def test_an_ensemble_exports_as_one_model_of_both_embeddings(tiny_checkpoint, tiny_dense_graphs, tmp_path, capsys):
+    other = _perturbed(tiny_checkpoint, tmp_path / "other.pt")
+    out = tmp_path / "ens.onnx"
+    argv = [str(tiny_checkpoint), "--out", str(out), "--graphs", str(tiny_dense_graphs), "--ensemble", str(other)]
+    assert main([*argv, "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["embedding_dim"] == 64 and report["parity_real_max_abs"] < 1e-4
+    emb = Embedder(out)
+    assert emb.info.embedding_dim == 64
+    a, _ = load_checkpoint(tiny_checkpoint)
+    b, _ = load_checkpoint(other)
+    assert [m["model_id"] for m in emb.info.raw["ensemble"]] == [model_id(a.state_dict()), model_id(b.state_dict())]
+    assert emb.model_id not in (model_id(a.state_dict()), model_id(b.state_dict()))
+    g = parity_graphs(50, a.config.in_channels, seed=4)
+    t = [torch.from_numpy(g[k]) for k in ("features", "mask", "adjacency")]
+    with torch.no_grad():
+        ea, eb = a(*t)[0].numpy(), b(*t)[0].numpy()
+    got = emb.embed_padded(**g)
+    np.testing.assert_allclose(got, np.concatenate([ea, eb], 1) / np.sqrt(2), atol=1e-5)
+    # the similarity the database ranks by is the members' mean
+    np.testing.assert_allclose(got @ got[7], (ea @ ea[7] + eb @ eb[7]) / 2, atol=1e-5)
+
+
+def test_an_ensemble_refuses_members_of_another_contract(tiny_checkpoint, tmp_path):
+    ckpt = torch.load(tiny_checkpoint, map_location="cpu", weights_only=True)
+    other = _perturbed(tiny_checkpoint, tmp_path / "other.pt", classes=list(reversed(ckpt["classes"])))
+    with pytest.raises(ValueError, match="its classes differs"):
+        export_model(tiny_checkpoint, tmp_path / "e.onnx", ensemble=[other])
+    assert not (tmp_path / "e.onnx").exists()
