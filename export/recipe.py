@@ -20,6 +20,9 @@ interrupted run resumes; ``--force`` redoes everything):
    with the real-graph parity check and the match-score calibration.
 5. ``calibrate_default``: the verified-match confidence (``vpr-calibrate``) on the calibration world.
 6. ``build_demo_db``: the demo database of the ``tiny`` world's ``day``/``forward`` frames, RGB-D only.
+7. With ``ensemble_labels`` (``--ensemble-labels``), ``train_ensemble``: more graph models on graphs of
+   other segmenters of the chain, exported with the shipped model as one ensemble, then calibrated
+   (``work/ensemble-calibrated.onnx``; not shipped: one forward pass per member).
 
 The defaults of ``Recipe`` are what made the shipped files; the seeds used are kept out of every
 evaluation (``bench/generalisation.py`` refuses them).
@@ -50,7 +53,7 @@ from vpr.sim.config import SimConfig
 from vpr.sim.config import preset as sim_preset
 from vpr.sim.generate import generate_dataset
 
-SEGMENTER, MODEL, DATABASE = "segmenter.onnx", "default.onnx", "places.npz"
+SEGMENTER, MODEL, DATABASE, ENSEMBLE = "segmenter.onnx", "default.onnx", "places.npz", "ensemble.onnx"
 
 
 def _training_worlds() -> tuple[SimConfig, ...]:
@@ -85,6 +88,11 @@ class Recipe:
     #: fine-tune's, -1 the shipped one's. The shipped model was trained on the first fine-tune's graphs;
     #: one trained on the second's measured no better on unseen worlds (``docs/default-model.md``).
     graph_labels: int = 1
+    #: more graph models, each trained as the shipped one on graphs of the chain's segmenter at that index
+    #: (as ``graph_labels``), exported with it as one ensemble (``vpr-export --ensemble``) and calibrated:
+    #: ``work/ensemble-calibrated.onnx``, not shipped (one forward pass per member: twice the embedding
+    #: time for two). ``(2,)`` rebuilds the ensemble of ``bench/generalisation.md``.
+    ensemble_labels: tuple[int, ...] = ()
     features: str = "full"
     train: TrainConfig = field(
         default_factory=lambda: TrainConfig(epochs=30, patience=6, node_drop=0.1, scale_jitter=0.05, turn_deg=30.0)
@@ -92,10 +100,20 @@ class Recipe:
     workers: int | None = None  # processes for rendering and graphs (default: one per core)
 
     def __post_init__(self) -> None:
-        if not -1 <= self.graph_labels <= len(self.seg_finetunes):
+        n = len(self.seg_finetunes)
+        for name, index in [("graph_labels", self.graph_labels)] + [
+            ("ensemble_labels", i) for i in self.ensemble_labels
+        ]:
+            if not -1 <= index <= n:
+                raise ValueError(
+                    f"{name} must be -1 (the shipped segmenter) or 0..{n} (the first segmenter or one of its "
+                    f"fine-tunes), got {index}"
+                )
+        used = [i % (n + 1) for i in (self.graph_labels, *self.ensemble_labels)]
+        if len(set(used)) != len(used):
             raise ValueError(
-                f"graph_labels must be -1 (the shipped segmenter) or 0..{len(self.seg_finetunes)} (the first "
-                f"segmenter or one of its fine-tunes), got {self.graph_labels}"
+                f"ensemble_labels must name segmenters other than graph_labels', each once: got graph_labels "
+                f"{self.graph_labels} and ensemble_labels {self.ensemble_labels}"
             )
 
     def to_json(self) -> dict:
@@ -167,14 +185,19 @@ def finetune_default_segmenter(
 
 
 def build_training_graphs(
-    recipe: Recipe, worlds: list[Path], segmenter: Path, work: Path, force: bool = False, progress: bool = True
+    recipe: Recipe,
+    worlds: list[Path],
+    segmenter: Path,
+    work: Path,
+    force: bool = False,
+    progress: bool = True,
+    folder: str = "graphs",
 ) -> list[Path]:
-    """One graph file per training world, of the segmenter's labels: ``work/graphs/<world>.npz``."""
+    """One graph file per training world, of the segmenter's labels: ``work/FOLDER/<world>.npz``."""
     cfg = GraphConfig(features=recipe.features)
     options = {"config": cfg, "workers": recipe.workers, "segmenter": segmenter, "progress": progress}
     return [
-        _unless_done(work / "graphs" / f"{w.name}.npz", force, partial(build_graph_dataset, w, **options))
-        for w in worlds
+        _unless_done(work / folder / f"{w.name}.npz", force, partial(build_graph_dataset, w, **options)) for w in worlds
     ]
 
 
@@ -191,14 +214,49 @@ def train_default_model(
     return _unless_done(work / MODEL, force, make)
 
 
+def train_ensemble(
+    recipe: Recipe,
+    worlds: list[Path],
+    chain: list[Path],
+    graphs: list[Path],
+    work: Path,
+    force: bool = False,
+    progress: bool = True,
+) -> Path:
+    """``ensemble_labels``' members, each trained as the shipped model on graphs of that segmenter of
+    ``chain`` (``work/graphs-seg<i>``, ``work/model-seg<i>``), exported with the shipped model's
+    checkpoint (``work/model``, trained on ``graphs``) as one ensemble: ``work/ensemble.onnx``."""
+    cfg = replace(recipe.train, features=recipe.features)
+    members = []
+    for index in recipe.ensemble_labels:
+        i = index % len(chain)
+        files = [
+            str(g) for g in build_training_graphs(recipe, worlds, chain[i], work, force, progress, f"graphs-seg{i}")
+        ]
+        run = work / f"model-seg{i}"
+        members.append(
+            _unless_done(run / "checkpoint.pt", force, lambda _, f=files, r=run: train(f, r, cfg, progress=progress))
+        )
+    files = [str(g) for g in graphs]
+    make = partial(export_model, work / "model" / "checkpoint.pt", graphs=files, ensemble=members)
+    return _unless_done(work / "ensemble.onnx", force, lambda out: make(out=out))
+
+
 def calibrate_default(
-    recipe: Recipe, model: Path, segmenter: Path, world: Path, work: Path, force: bool = False, progress: bool = True
+    recipe: Recipe,
+    model: Path,
+    segmenter: Path,
+    world: Path,
+    work: Path,
+    force: bool = False,
+    progress: bool = True,
+    name: str = "default-calibrated.onnx",
 ) -> Path:
     """The model with its verified-match confidence fitted on the calibration world (RGB-D only):
-    ``work/default-calibrated.onnx``."""
+    ``work/NAME``."""
     options = {"map_conditions": (recipe.calibration_map,), "labels": "segmenter", "segmenter": segmenter}
     make = partial(calibrate, model, world, progress=progress, **options)
-    return _unless_done(work / "default-calibrated.onnx", force, make)
+    return _unless_done(work / name, force, make)
 
 
 def build_demo_db(
@@ -245,6 +303,13 @@ def rebuild_defaults(
         for name, path in files.items():
             shutil.copyfile(path, out / name)
         files = {name: out / name for name in files}
+    if recipe.ensemble_labels:  # not shipped: it stays in work
+        ens = step("ensemble", lambda: train_ensemble(recipe, worlds["train"], chain, graphs, work, force, progress))
+        calibration = worlds["calibration"][0]
+        files[ENSEMBLE] = step(
+            "ensemble calibration",
+            lambda: calibrate_default(recipe, ens, seg, calibration, work, force, progress, "ensemble-calibrated.onnx"),
+        )
     (work / "recipe.json").write_text(
         json.dumps(
             {"recipe": recipe.to_json(), "minutes": minutes, "files": {k: str(v) for k, v in files.items()}}, indent=2
@@ -265,9 +330,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--workers", type=int, default=None, help="processes for rendering and graphs (default: one per core)"
     )
+    p.add_argument(
+        "--ensemble-labels",
+        type=int,
+        nargs="+",
+        default=[],
+        help="also train a model on graphs of each of these segmenters of the chain (0 the first, -1 the shipped) "
+        "and export it with the shipped model as an ensemble (work/ensemble-calibrated.onnx; 2 rebuilds "
+        "bench/generalisation.md's)",
+    )
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        files = rebuild_defaults(replace(Recipe(), workers=args.workers), args.work, args.out, args.force)
+        recipe = replace(Recipe(), workers=args.workers, ensemble_labels=tuple(args.ensemble_labels))
+        files = rebuild_defaults(recipe, args.work, args.out, args.force)
     except (ValueError, FileNotFoundError) as exc:
         p.error(str(exc))
     print(json.dumps({k: str(v) for k, v in files.items()}))

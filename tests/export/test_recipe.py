@@ -39,10 +39,16 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
             (SegTrainConfig(input="rgbd", epochs=1, batch_size=4, val_frames=8, lr=5e-5, threads=1), 2),
         ),
         train=TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=2, patience=2, node_drop=0.1),
+        ensemble_labels=(2,),
         workers=1,
     )
     files = rebuild_defaults(recipe, tmp_path / "work", tmp_path / "out", progress=False)
-    assert sorted(p.name for p in files.values()) == ["default.onnx", "places.npz", "segmenter.onnx"]
+    assert sorted(p.name for p in files.values()) == [
+        "default.onnx",
+        "ensemble-calibrated.onnx",
+        "places.npz",
+        "segmenter.onnx",
+    ]
     seg = Segmenter(files["segmenter.onnx"])
     emb = Embedder(files["default.onnx"])
     assert emb.info.raw.get("verification")  # calibrated on the calibration world
@@ -58,6 +64,8 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
         "model",
         "calibration",
         "demo database",
+        "ensemble",
+        "ensemble calibration",
     }
     # the second fine-tune, from the first one's weights, is the shipped segmenter
     first = Segmenter(tmp_path / "work" / "segmenter-finetuned.onnx").info.model_id
@@ -68,6 +76,12 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
     # the training graphs are of the first fine-tune's labels (Recipe.graph_labels = 1)
     assert graphs and all(GraphDataset.load(g).labels == f"segmenter {first}" for g in graphs)
     assert [w["seed"] for w in log["recipe"]["train_worlds"]] == [61, 62]
+    # the ensemble: the shipped model and one trained on graphs of the shipped segmenter's labels
+    ens = Embedder(files["ensemble.onnx"])
+    assert ens.info.embedding_dim == 64 and ens.info.raw.get("verification")
+    assert [m["model_id"] for m in ens.info.raw["ensemble"]][0] == emb.model_id
+    member_graphs = sorted((tmp_path / "work" / "graphs-seg2").glob("*.npz"))
+    assert member_graphs and all(GraphDataset.load(g).labels == f"segmenter {seg.info.model_id}" for g in member_graphs)
     # A second run finds every step's output and redoes nothing.
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "work").glob("*.onnx")}
     rebuild_defaults(recipe, tmp_path / "work", progress=False)
@@ -79,3 +93,8 @@ def test_the_recipe_names_the_segmenters_it_can_label_graphs_with():
     Recipe(graph_labels=-1)
     with pytest.raises(ValueError, match=r"graph_labels must be -1 .* or 0\.\.2"):
         Recipe(graph_labels=3)
+    Recipe(ensemble_labels=(2,))
+    with pytest.raises(ValueError, match="ensemble_labels must name segmenters other than"):
+        Recipe(ensemble_labels=(1,))  # the shipped model's own graphs
+    with pytest.raises(ValueError, match="ensemble_labels must name segmenters other than"):
+        Recipe(ensemble_labels=(2, -1))  # -1 is 2 here
