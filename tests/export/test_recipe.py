@@ -79,7 +79,8 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
     # the ensemble: the shipped model and one trained on graphs of the shipped segmenter's labels
     ens = Embedder(files["ensemble.onnx"])
     assert ens.info.embedding_dim == 64 and ens.info.raw.get("verification")
-    assert [m["model_id"] for m in ens.info.raw["ensemble"]][0] == emb.model_id
+    members = [m["model_id"] for m in ens.info.raw["ensemble"]]
+    assert len(members) == 2 and members[0] == emb.model_id != members[1]
     member_graphs = sorted((tmp_path / "work" / "graphs-seg2").glob("*.npz"))
     assert member_graphs and all(GraphDataset.load(g).labels == f"segmenter {seg.info.model_id}" for g in member_graphs)
     # A second run finds every step's output and redoes nothing.
