@@ -40,7 +40,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -235,11 +235,13 @@ def export_model(
     cfg = cfg or ExportConfig()
     t0 = time.perf_counter()
     out = check_output(out)
-    net, ckpt = load_checkpoint(checkpoint)
-    kmax, in_ch, dim, extra = ckpt["kmax"], net.config.in_channels, net.config.embedding_dim, {}
     if ensemble:
         net, ckpt, members = load_ensemble([checkpoint, *ensemble])
-        dim, extra = net.embedding_dim, {"embedding_dim": net.embedding_dim, "ensemble": members}
+        first, dim, extra = net.members[0], net.embedding_dim, {"embedding_dim": net.embedding_dim, "ensemble": members}
+    else:
+        net, ckpt = load_checkpoint(checkpoint)
+        first, dim, extra = net, net.config.embedding_dim, {}
+    kmax, in_ch = ckpt["kmax"], first.config.in_channels
     mid = model_id(net.state_dict()) + ("-int8" if cfg.int8 else "")
     real, cal_sets = real_graphs(ckpt, graphs) if graphs is not None else (None, None)
     calibration = _calibrate(net, cal_sets) if cal_sets is not None else None
@@ -316,23 +318,17 @@ def near_ties(net: nn.Module, graph: dict[str, np.ndarray], tie_gap: float) -> l
     pools = {u: p for u, p in enumerate(getattr(net, "pools", [])) if getattr(p, "order", None) == "score"}
     seen: dict[int, tuple[torch.Tensor, ...]] = {}
 
-    def spy(unit, pool):
-        plain = pool.sort_order
-
-        def sort_order(x, raw, mask):
-            order = plain(x, raw, mask)
+    def record(unit, pool):
+        def keep(order, x, raw, mask):
             seen[unit] = (raw[0], (x @ pool.tiebreak)[0], order[0], int(mask[0].sum()))
             return order
 
-        return sort_order
+        return _sort_order_changed(pool, keep)
 
-    for unit, pool in pools.items():
-        pool.sort_order = spy(unit, pool)
-    try:
+    with ExitStack() as stack:
+        for unit, pool in pools.items():
+            stack.enter_context(record(unit, pool))
         _run_torch(net, graph)
-    finally:
-        for pool in pools.values():
-            del pool.sort_order
     pairs = []
     for unit, (raw, tb, order, n) in seen.items():
         k, t = raw[order[:n]].double(), tb[order[:n]].double()
@@ -345,20 +341,26 @@ def near_ties(net: nn.Module, graph: dict[str, np.ndarray], tie_gap: float) -> l
 
 
 @contextmanager
-def _swapped(pool: nn.Module, pos: int) -> Iterator[None]:
-    """``pool.sort_order`` with the nodes at ``pos`` and ``pos + 1`` of its order swapped."""
+def _sort_order_changed(pool: nn.Module, change: Callable[..., torch.Tensor]) -> Iterator[None]:
+    """``pool.sort_order`` (``GSAP``) returning ``change(order, x, raw, mask)`` of its own order, on this
+    instance until the block ends."""
     plain = pool.sort_order
-
-    def sort_order(x, raw, mask):
-        order = plain(x, raw, mask).clone()
-        order[:, [pos, pos + 1]] = order[:, [pos + 1, pos]]
-        return order
-
-    pool.sort_order = sort_order
+    pool.sort_order = lambda x, raw, mask: change(plain(x, raw, mask), x, raw, mask)
     try:
         yield
     finally:
         del pool.sort_order
+
+
+def _swapped(pool: nn.Module, pos: int):
+    """``pool.sort_order`` with the nodes at ``pos`` and ``pos + 1`` of its order swapped."""
+
+    def swap(order, *_):
+        order = order.clone()
+        order[:, [pos, pos + 1]] = order[:, [pos + 1, pos]]
+        return order
+
+    return _sort_order_changed(pool, swap)
 
 
 def _int8_cosines(int8, fp32, inputs: list[dict[str, np.ndarray]], minimum: float) -> np.ndarray:

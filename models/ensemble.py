@@ -21,7 +21,6 @@ from collections.abc import Sequence
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 
 class EnsembleNet(nn.Module):
@@ -53,6 +52,6 @@ class EnsembleNet(nn.Module):
         self, features: torch.Tensor, mask: torch.Tensor, adjacency: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         outs = [m(features, mask, adjacency) for m in self.members]
-        embedding = torch.cat([F.normalize(e, dim=-1) for e, _ in outs], dim=-1) / math.sqrt(len(outs))
+        embedding = torch.cat([e for e, _ in outs], dim=-1) / math.sqrt(len(outs))  # members' are unit length
         log_probs = torch.logsumexp(torch.stack([lp for _, lp in outs]), dim=0) - math.log(len(outs))
         return embedding, log_probs
