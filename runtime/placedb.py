@@ -20,6 +20,14 @@ File format (``save``/``load``): an uncompressed ``.npz`` without pickles, ``for
 version 2 (version 1, without scene structure, still loads); its arrays are listed in
 ``vpr.runtime.placedb_format``.
 
+Turned views (``turns``): a database made with ``PlaceDB(..., turns=(30, -30))`` keeps, beside each
+entry's embedding, the embeddings of its frame's graph as seen from cameras turned by those angles
+(``vpr.runtime.turn``; ``Recognizer.enroll`` and ``vpr-db build --turns`` make them), so that a robot
+that comes back with another heading still finds the place. An entry scores its best view, each turned
+view's similarity lowered by ``turn_margin`` (a straight view wins a near tie); ``similarity`` is that
+score. Verification still checks the entry's one scene structure (it fits any rotation). The views cost
+memory and search time in proportion (1 + len(turns)).
+
 Not thread-safe: guard a database shared between threads with a lock.
 """
 
@@ -41,6 +49,7 @@ from vpr.runtime.placedb_format import (
     check_header,
     pack,
     read_arrays,
+    read_turns,
     scalar_int,
     scalar_str,
     unpack,
@@ -53,6 +62,7 @@ from vpr.runtime.placedb_inputs import (
     check_places,
     check_poses,
     check_structures,
+    check_turns,
     unit_rows,
 )
 from vpr.runtime.placedb_search import search
@@ -108,28 +118,46 @@ class PlaceDB:
         dtype: storage dtype, ``"float32"`` or ``"float16"`` (half the file size; similarities then agree
             with float32 to about 1e-3). Search always scans a float32 matrix: for float16 storage a float32
             copy is made by the first query and kept, so a queried float16 database holds both in memory.
+        turns: the turned views each entry keeps (module docstring), in degrees, left positive: distinct,
+            non-zero, each strictly between -90 and 90; empty (the default) for none.
+        turn_margin: what a turned view's similarity is lowered by, in [0, 1] (``DEFAULT_TURN_MARGIN``).
     """
 
-    def __init__(self, dim: int, model_id: str, dtype: str = "float32") -> None:
+    #: the default ``turn_margin``: chosen on a development world (seed 41, bench/generalisation.md)
+    DEFAULT_TURN_MARGIN = 0.02
+
+    def __init__(
+        self,
+        dim: int,
+        model_id: str,
+        dtype: str = "float32",
+        turns: Sequence[float] = (),
+        turn_margin: float = DEFAULT_TURN_MARGIN,
+    ) -> None:
         if isinstance(dim, bool) or not isinstance(dim, int | np.integer) or dim < 1:
             raise ValueError(f"dim must be a positive integer, got {dim!r}")
         if not isinstance(model_id, str) or not model_id:
             raise ValueError(f"model_id must be a non-empty string, got {model_id!r}")
         if dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
+        self._turns = check_turns(turns)
+        if isinstance(turn_margin, bool) or not isinstance(turn_margin, int | float) or not 0 <= turn_margin <= 1:
+            raise ValueError(f"turn_margin must be a number in [0, 1], got {turn_margin!r}")
+        self._turn_margin = float(turn_margin)
         self._dim = int(dim)
         self._model_id = model_id
         self._dtype = dtype
         self._n = 0
         self._next_id = 0
-        # Capacity arrays (amortised doubling); only the first _n rows are live.
-        self._emb = np.empty((0, self._dim), dtype=dtype)
+        # Capacity arrays (amortised doubling); only the first _n rows are live. _views[0] holds the entries'
+        # embeddings, _views[1 + t] their views turned by turns[t].
+        self._views = np.empty((1 + len(self._turns), 0, self._dim), dtype=dtype)
         self._places = np.empty(0, dtype=np.int64)
         self._ids = np.empty(0, dtype=np.int64)
         self._poses = np.empty((0, 4, 4), dtype=np.float64)  # NaN where an entry has no pose
         self._meta: list[dict] = []
         self._struct: list[Structure | None] = []
-        # float16 storage only: a float32 copy of _emb searched by queries, made on the first query and then
+        # float16 storage only: a float32 copy of _views searched by queries, made on the first query and then
         # kept up to date by add (dropped by remove). Converting float16 on every query instead (chunked) is
         # slower than searching the cached copy (bench/placedb.py), at the price of the float32 copy's memory
         # while the database is being queried.
@@ -158,6 +186,21 @@ class PlaceDB:
         return self._dtype
 
     @property
+    def turns(self) -> tuple[float, ...]:
+        """The turned views each entry keeps, in degrees (left positive); empty for none."""
+        return self._turns
+
+    @property
+    def turn_margin(self) -> float:
+        """What a turned view's similarity is lowered by before an entry's best view counts."""
+        return self._turn_margin
+
+    @property
+    def _emb(self) -> np.ndarray:
+        """The capacity array of the entries' (straight) embeddings."""
+        return self._views[0]
+
+    @property
     def path(self) -> Path | None:
         """The file this database was last loaded from or saved to, if any."""
         return self._path
@@ -166,9 +209,10 @@ class PlaceDB:
         return self._n
 
     def __repr__(self) -> str:
+        turns = f", turns={self._turns}" if self._turns else ""
         return (
             f"PlaceDB(entries={self._n}, places={len(np.unique(self.places))}, dim={self._dim}, "
-            f"dtype={self._dtype!r}, model_id={self._model_id!r})"
+            f"dtype={self._dtype!r}, model_id={self._model_id!r}{turns})"
         )
 
     embeddings = _live_rows(
@@ -177,6 +221,15 @@ class PlaceDB:
         "later adds and removes).",
     )
     places = _live_rows("_places", "[N] int64 place id of each row (read-only view).")
+
+    @property
+    def turned(self) -> np.ndarray:
+        """[T, N, D] the entries' turned views, ``turns[t]`` in ``[t]`` (a read-only view; [0, N, D] without
+        turns)."""
+        v = self._views[1:, : self._n].view()
+        v.flags.writeable = False
+        return v
+
     entry_ids = _live_rows("_ids", "[N] int64 entry id of each row, ascending (read-only view).")
     poses = _live_rows(
         "_poses", "[N, 4, 4] float64 camera-to-world poses, all-NaN for entries without one (read-only view)."
@@ -221,13 +274,15 @@ class PlaceDB:
 
     def entries(self, rows: Any) -> dict[str, Any]:
         """The stored fields of ``rows`` (1-D, e.g. one row of ``query_batch``'s indices): a dict of
-        ``entry_ids`` [M], ``places`` [M], ``embeddings`` [M, D] float32, ``poses`` [M, 4, 4] (NaN where
-        absent) and ``metadata`` (list of M dicts)."""
+        ``entry_ids`` [M], ``places`` [M], ``embeddings`` [M, D] float32, ``turned`` [M, T, D] float32 (the
+        turned views, ``turns``; T may be 0), ``poses`` [M, 4, 4] (NaN where absent) and ``metadata`` (list
+        of M dicts)."""
         r = self._check_rows(rows)
         return {
             "entry_ids": self._ids[r],
             "places": self._places[r],
             "embeddings": self._emb[r].astype(np.float32),
+            "turned": self._views[1:, r].transpose(1, 0, 2).astype(np.float32),
             "poses": self._poses[r],
             "metadata": [copy.deepcopy(self._meta[i]) for i in r],
         }
@@ -288,6 +343,7 @@ class PlaceDB:
         poses: Any = None,
         metadata: Sequence[dict] | None = None,
         structures: Sequence[Structure | None] | None = None,
+        turned: Any = None,
     ) -> np.ndarray:
         """Enroll entries; returns their new entry ids ([N] int64).
 
@@ -300,13 +356,16 @@ class PlaceDB:
                 tuples become lists, non-string keys strings), so they come back from a file unchanged.
             structures: None or N items, each a ``Structure`` (what verification checks) or None; stored in
                 ``placedb_format.STRUCT_DTYPES`` (``placedb_format.canonical_structure``).
+            turned: the entries' turned views, [N, T, D] (or [T, D] for one [D] embedding) in the order of
+                ``turns``, checked and stored as ``embeddings``: required when the database keeps turned views,
+                refused when it does not.
 
         Raises:
             ValueError: if any input is invalid; the database is then unchanged.
         """
         emb, single = check_embeddings(embeddings, self._dim)
         n = len(emb)
-        unit = emb.astype(self._dtype)
+        views = np.concatenate([emb[None], self._check_turned(turned, n, single)]).astype(self._dtype)
         pl = check_places(places, n, single)
         pose_arr = check_poses(poses, n, single)
         meta = check_metadata(metadata, n, self._next_id)
@@ -315,9 +374,9 @@ class PlaceDB:
         # All validated: now change the database.
         self._reserve(self._n + n)
         a, b = self._n, self._n + n
-        self._emb[a:b] = unit
+        self._views[:, a:b] = views
         if self._search32 is not None:
-            self._search32[a:b] = unit
+            self._search32[:, a:b] = views
         self._places[a:b] = pl
         ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
         self._ids[a:b] = ids
@@ -346,7 +405,7 @@ class PlaceDB:
             return 0
         keep = np.flatnonzero(~drop)
         # New arrays rather than compacting in place, so views handed out earlier stay valid snapshots.
-        self._emb = self._emb[keep]
+        self._views = self._views[:, keep]
         self._places = self._places[keep]
         self._ids = self._ids[keep]
         self._poses = self._poses[keep]
@@ -385,7 +444,7 @@ class PlaceDB:
         unit = unit_rows(q, "query embeddings", "query")
         if self._n == 0:
             raise ValueError("the place database is empty")
-        return search(self._search_matrix(), unit, min(int(k), self._n))
+        return search(self._search_matrix(), unit, min(int(k), self._n), self._penalties())
 
     # ------------------------------------------------------------------ files
 
@@ -398,7 +457,16 @@ class PlaceDB:
             raise ValueError(f"{path} is a folder; give a file path such as {path / 'places.npz'}")
         n = self._n
         entries = Entries(
-            self._emb[:n], self._places[:n], self._ids[:n], self._poses[:n], self._meta, self._struct, self._next_id
+            self._emb[:n],
+            self._places[:n],
+            self._ids[:n],
+            self._poses[:n],
+            self._meta,
+            self._struct,
+            self._next_id,
+            turns=self._turns,
+            turn_margin=self._turn_margin,
+            turned=self._views[1:, :n],
         )
         arrays = pack(self._model_id, entries)
         with atomic_path(path, suffix=".npz", durable=True) as tmp:
@@ -430,7 +498,8 @@ class PlaceDB:
                 "rebuild it with vpr-db build"
             )
         try:
-            db = cls(scalar_int(arrays, "dim", path), built_with, scalar_str(arrays, "dtype", path))
+            turns, margin = read_turns(arrays, path, version)
+            db = cls(scalar_int(arrays, "dim", path), built_with, scalar_str(arrays, "dtype", path), turns, margin)
         except ValueError as exc:
             raise ValueError(f"{path} is inconsistent: {exc}") from None
         db._take(unpack(arrays, path, db.dim, db.dtype, version))
@@ -440,8 +509,9 @@ class PlaceDB:
 
     def summary(self) -> dict[str, Any]:
         """Counts for a status line: entries, distinct places, dim, dtype, model_id, entries per place
-        (min and max, 0 when empty), entries with a pose and with scene structure, next id, and the file
-        (path and size in bytes, None unless loaded or saved)."""
+        (min and max, 0 when empty), entries with a pose and with scene structure, the turned views (turns
+        in degrees and their margin), next id, and the file (path and size in bytes, None unless loaded or
+        saved)."""
         _, counts = np.unique(self._places[: self._n], return_counts=True)
         return {
             "entries": self._n,
@@ -453,6 +523,8 @@ class PlaceDB:
             "entries_per_place_max": int(counts.max()) if len(counts) else 0,
             "with_pose": int(self.has_pose.sum()),
             "with_structure": int(self.has_structure.sum()),
+            "turns": list(self._turns),
+            "turn_margin": self._turn_margin,
             "next_id": self._next_id,
             "file": str(self._path) if self._path is not None else None,
             "file_bytes": self._file_bytes,
@@ -468,24 +540,55 @@ class PlaceDB:
             return
         new_cap = max(needed, 2 * cap, _MIN_CAPACITY)
         n = self._n
-        emb = np.empty((new_cap, self._dim), dtype=self._dtype)
+        shape = (len(self._views), new_cap, self._dim)
+        views = np.empty(shape, dtype=self._dtype)
         places = np.empty(new_cap, dtype=np.int64)
         ids = np.empty(new_cap, dtype=np.int64)
         poses = np.full((new_cap, 4, 4), np.nan)
-        search32 = None if self._search32 is None else np.empty((new_cap, self._dim), dtype=np.float32)
-        emb[:n], places[:n], ids[:n], poses[:n] = self._emb[:n], self._places[:n], self._ids[:n], self._poses[:n]
+        search32 = None if self._search32 is None else np.empty(shape, dtype=np.float32)
+        views[:, :n], places[:n], ids[:n], poses[:n] = (
+            self._views[:, :n],
+            self._places[:n],
+            self._ids[:n],
+            self._poses[:n],
+        )
         if search32 is not None:
-            search32[:n] = self._search32[:n]
-        self._emb, self._places, self._ids, self._poses, self._search32 = emb, places, ids, poses, search32
+            search32[:, :n] = self._search32[:, :n]
+        self._views, self._places, self._ids, self._poses, self._search32 = views, places, ids, poses, search32
 
     def _search_matrix(self) -> np.ndarray:
-        """The [N, D] float32 matrix queries are scored against."""
+        """The [N, D] float32 matrix queries are scored against ([V, N, D] with turned views)."""
         if self._dtype == "float32":
-            return self._emb[: self._n]
-        if self._search32 is None:
-            self._search32 = np.empty(self._emb.shape, dtype=np.float32)
-            self._search32[: self._n] = self._emb[: self._n]
-        return self._search32[: self._n]
+            mat = self._views[:, : self._n]
+        else:
+            if self._search32 is None:
+                self._search32 = np.empty(self._views.shape, dtype=np.float32)
+                self._search32[:, : self._n] = self._views[:, : self._n]
+            mat = self._search32[:, : self._n]
+        return mat[0] if len(mat) == 1 else mat
+
+    def _penalties(self) -> np.ndarray:
+        """What each view's similarity is lowered by in search: 0 for the straight one, ``turn_margin``."""
+        return np.array([0.0] + [self._turn_margin] * len(self._turns))
+
+    def _check_turned(self, turned: Any, n: int, single: bool) -> np.ndarray:
+        """``add``'s ``turned`` as [T, N, D] float64 unit rows (checked like embeddings)."""
+        t = len(self._turns)
+        if turned is None:
+            if t:
+                raise ValueError(
+                    f"this database keeps turned views (turns {', '.join(f'{d:g}' for d in self._turns)} degrees): "
+                    f"add needs each entry's {t} turned embeddings (Recognizer.enroll makes them)"
+                )
+            return np.zeros((0, n, self._dim))
+        if not t:
+            raise ValueError("this database keeps no turned views (turns is empty); add takes no turned embeddings")
+        arr = as_float_array(turned, "turned embeddings")
+        want = (t, self._dim) if single else (n, t, self._dim)
+        if arr.shape != want:
+            raise ValueError(f"turned embeddings must have shape {list(want)} (turns {self._turns}), got {arr.shape}")
+        rows = unit_rows(arr.reshape(-1, self._dim), "turned embeddings", "turned view")
+        return rows.reshape(n, t, self._dim).transpose(1, 0, 2)
 
     def _check_rows(self, rows: Any) -> np.ndarray:
         r = as_int_array(rows, "rows")
@@ -498,7 +601,8 @@ class PlaceDB:
 
     def _take(self, entries: Entries) -> None:
         """Take over the (checked) entries of a loaded file."""
-        self._emb = entries.embeddings
+        turned = entries.turned if entries.turned is not None else np.zeros((0, *entries.embeddings.shape))
+        self._views = np.ascontiguousarray(np.concatenate([entries.embeddings[None], turned.astype(self._dtype)]))
         self._places = entries.places
         self._ids = entries.entry_ids
         self._poses = entries.poses

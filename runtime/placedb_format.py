@@ -1,8 +1,8 @@
 """The file format of the place database (``places.npz``): the arrays ``PlaceDB.save`` writes, the checks
 ``PlaceDB.load`` runs on a file's arrays, and the dtypes scene structure is stored in.
 
-An uncompressed ``.npz`` without pickles, ``format="graphvpr-places"``, ``format_version=2`` (version 1, the
-same without the ``struct_*`` arrays, still loads):
+An uncompressed ``.npz`` without pickles, ``format="graphvpr-places"``, ``format_version=2`` for a database
+without turned views and 3 for one with them (version 1, without the ``struct_*`` arrays, still loads):
 
     format, model_id, dtype   0-d unicode arrays
     format_version, dim, next_id   0-d int64
@@ -16,6 +16,9 @@ same without the ``struct_*`` arrays, still loads):
     struct_image_size [N, 2] int32, (width, height) of each entry's frame (0 without structure)
     struct_labels [T] uint8, struct_xyz [T, 3] float32 (NaN: no depth), struct_areas [T] int32,
     struct_boxes [T, 4] int16: the T = sum of the non-negative counts blobs, entry after entry
+    turns         [V] float64, version 3 only: the turned views' angles in degrees (``PlaceDB``'s ``turns``)
+    turn_margin   0-d float64, version 3 only
+    turned        [V, N, dim] in the storage dtype, version 3 only: the views, unit rows
 """
 
 from __future__ import annotations
@@ -32,7 +35,9 @@ from vpr.runtime.verify import Structure
 
 FORMAT_NAME = "graphvpr-places"
 FORMAT_VERSION = 2
-SUPPORTED_VERSIONS = (1, 2)
+#: the version of a file with turned views
+TURNED_VERSION = 3
+SUPPORTED_VERSIONS = (1, 2, 3)
 STRUCT_KEYS = ("struct_counts", "struct_image_size", "struct_labels", "struct_xyz", "struct_areas", "struct_boxes")
 #: The dtype each ``Structure`` array is stored in (``places.npz`` and the service's journal).
 STRUCT_DTYPES = {
@@ -59,6 +64,9 @@ class Entries:
         metadata: N dicts.
         structures: N ``Structure`` (in ``STRUCT_DTYPES``) or None.
         next_id: the entry id the next added entry gets.
+        turns: the turned views' angles in degrees (empty for none).
+        turn_margin: what a turned view's similarity is lowered by.
+        turned: [T, N, D] unit rows in the storage dtype, the views of ``turns`` (None or [0, N, D] for none).
     """
 
     embeddings: np.ndarray
@@ -68,6 +76,9 @@ class Entries:
     metadata: list[dict]
     structures: list[Structure | None]
     next_id: int
+    turns: tuple[float, ...] = ()
+    turn_margin: float = 0.0
+    turned: np.ndarray | None = None
 
 
 def pack(model_id: str, entries: Entries) -> dict[str, np.ndarray]:
@@ -76,7 +87,7 @@ def pack(model_id: str, entries: Entries) -> dict[str, np.ndarray]:
     has_pose = ~np.isnan(entries.poses[:, 0, 0])
     arrays = {
         "format": np.array(FORMAT_NAME),
-        "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
+        "format_version": np.array(TURNED_VERSION if entries.turns else FORMAT_VERSION, dtype=np.int64),
         "model_id": np.array(model_id),
         "dim": np.array(emb.shape[1], dtype=np.int64),
         "dtype": np.array(emb.dtype.name),
@@ -89,6 +100,13 @@ def pack(model_id: str, entries: Entries) -> dict[str, np.ndarray]:
         "next_id": np.array(entries.next_id, dtype=np.int64),
         **_pack_structures(entries.structures),
     }
+    if entries.turns:
+        assert entries.turned is not None and entries.turned.shape == (len(entries.turns), *emb.shape)
+        arrays |= {
+            "turns": np.array(entries.turns, dtype=np.float64),
+            "turn_margin": np.array(entries.turn_margin, dtype=np.float64),
+            "turned": entries.turned,
+        }
     assert all(a.dtype.kind in "biufU" for a in arrays.values()), "np.savez must not need pickles"
     return arrays
 
@@ -107,6 +125,21 @@ def check_header(a: dict[str, np.ndarray], path: Path) -> int:
     return check_format(meta, path, FORMAT_NAME, SUPPORTED_VERSIONS, f"a {FORMAT_NAME!r} place database")
 
 
+def read_turns(a: dict[str, np.ndarray], path: Path, version: int) -> tuple[tuple[float, ...], float]:
+    """A file's turned views: ``(turns, turn_margin)``, none before version 3."""
+    if version < TURNED_VERSION:
+        return (), 0.0
+    for key in ("turns", "turn_margin", "turned"):
+        if key not in a:
+            raise ValueError(f"{path} is missing arrays: {key}")
+    turns, margin = a["turns"], a["turn_margin"]
+    if turns.dtype.kind != "f" or turns.ndim != 1 or not len(turns):
+        raise _inconsistent(path, f"turns must be a non-empty 1-D float array, got {turns.dtype} {turns.shape}")
+    if margin.dtype.kind != "f" or margin.ndim != 0:
+        raise _inconsistent(path, f"turn_margin must be a 0-d float, got {margin.dtype} {margin.shape}")
+    return tuple(float(t) for t in turns), float(margin)
+
+
 def unpack(a: dict[str, np.ndarray], path: Path, dim: int, dtype: str, version: int) -> Entries:
     """The entries of a file's arrays ``a`` (of format ``version``, ``check_header``), checked for consistency
     with each other and with the database's ``dim`` and storage ``dtype``."""
@@ -117,6 +150,13 @@ def unpack(a: dict[str, np.ndarray], path: Path, dim: int, dtype: str, version: 
     poses = _full_poses(a, n, path)
     _check_unit_rows(a["embeddings"], path)
     metadata = _unpack_metadata(a["metadata_json"], n, path)
+    turned = None
+    if version >= TURNED_VERSION:
+        turned = a["turned"]
+        want = (len(a["turns"]), n, dim)
+        if turned.dtype != np.dtype(dtype) or turned.shape != want:
+            raise _inconsistent(path, f"turned views are {turned.dtype} {turned.shape}, expected {dtype} {list(want)}")
+        _check_unit_rows(turned.reshape(-1, dim), path)
     return Entries(
         embeddings=np.ascontiguousarray(a["embeddings"]),
         places=a["places"],
@@ -125,6 +165,9 @@ def unpack(a: dict[str, np.ndarray], path: Path, dim: int, dtype: str, version: 
         metadata=metadata,
         structures=_unpack_structures(a, n, path) if version >= 2 else [None] * n,
         next_id=next_id,
+        turns=tuple(float(t) for t in a["turns"]) if turned is not None else (),
+        turn_margin=float(a["turn_margin"]) if turned is not None else 0.0,
+        turned=None if turned is None else np.ascontiguousarray(turned),
     )
 
 

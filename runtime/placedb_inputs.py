@@ -5,6 +5,7 @@ wrong (before the database changes)."""
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -66,6 +67,24 @@ def check_embeddings(embeddings: Any, dim: int) -> tuple[np.ndarray, bool]:
     if emb.shape[1] != dim:
         raise ValueError(f"embedding dimension {emb.shape[1]} does not match the database dimension {dim}")
     return unit_rows(emb, "embeddings", "row"), single
+
+
+def check_turns(turns: Any) -> tuple[float, ...]:
+    """The turned views of a database (``PlaceDB``'s ``turns``): distinct non-zero finite angles in degrees,
+    each strictly between -90 and 90."""
+    if isinstance(turns, str) or not isinstance(turns, Sequence | np.ndarray):
+        raise ValueError(f"turns must be a sequence of angles in degrees, got {turns!r}")
+    out = []
+    for given in turns:
+        if isinstance(given, bool) or not isinstance(given, int | float | np.integer | np.floating):
+            raise ValueError(f"turns must be numbers of degrees, got {given!r}")
+        t = float(given)
+        if not math.isfinite(t) or t == 0 or abs(t) >= 90:
+            raise ValueError(f"each turn must be non-zero and strictly between -90 and 90 degrees, got {t:g}")
+        if t in out:
+            raise ValueError(f"turns must be distinct, got {t:g} twice")
+        out.append(t)
+    return tuple(out)
 
 
 def check_places(places: Any, n: int, single: bool) -> np.ndarray:
