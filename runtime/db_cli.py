@@ -1,7 +1,7 @@
 """``vpr-db``: build, inspect and evaluate place databases with the lean runtime (no torch).
 
     vpr-db build DATASET --out places.npz [--model model.onnx] [--condition day --camera forward]
-                         [--place-spacing 5]
+                         [--place-spacing 5] [--turns 30,-30 [--turn-margin 0.02]]
     vpr-db info places.npz
     vpr-db eval DATASET [--db places.npz] [--model model.onnx] [--condition night --camera left] [--json]
                         [--no-verify] [--streams] [--viz DIR] [--truth {auto,place,pose}]
@@ -15,7 +15,10 @@ segmenter; ``--class-map`` for one of your own, ``docs/segmenter.md``); ``frame`
 ``--camera`` and ``--sequence`` filters (comma-separated, may be repeated); an unknown value is an error listing the
 dataset's values; and the reader options ``--intrinsics`` and ``--sync-ms`` of a recording (a TUM RGB-D
 folder; an error for a format that does not take them). ``build`` refuses to replace an existing file unless
-``--force`` (or adds to it with ``--append``, which checks the model). Errors print
+``--force`` (or adds to it with ``--append``, which checks the model and keeps the file's turned views).
+``--turns`` gives each entry turned views (``PlaceDB``'s ``turns``: the frame's graph as seen from its
+camera turned by those angles, left positive), so queries from a robot whose camera points another way
+still find the place; ``bench/generalisation.md`` measures what they gain and cost. Errors print
 ``vpr-db: error: <message>`` and exit 2.
 
 ``eval`` verifies the matches geometrically by default (``Recognizer``; ``--no-verify`` for the embedding
@@ -56,6 +59,7 @@ from vpr.runtime.embedder import Embedder
 from vpr.runtime.frame import Frame
 from vpr.runtime.metrics import PoseTolerance, PRCurve, pose_distances, pr_curve
 from vpr.runtime.placedb import DTYPES, PlaceDB
+from vpr.runtime.placedb_inputs import check_turns
 from vpr.runtime.readers import Dataset, open_dataset, open_frames
 from vpr.runtime.readers.cli import add_filter_arguments, add_reader_arguments, filter_values, with_reader_options
 from vpr.runtime.recognizer import LABEL_SOURCES, STAGES, Recognition, Recognizer
@@ -149,21 +153,31 @@ def build_db(
     segmenter: str | Path | Segmenter | None = None,
     class_map: str | Path | None = None,
     place_spacing: float = 5.0,
+    turns: Sequence[float] | None = None,
+    turn_margin: float | None = None,
 ) -> Path:
     """Enroll every (filtered) frame of a dataset that has a place label, or else a pose (a place from the
     pose: ``places_from_poses``, ``place_spacing`` metres of camera path); returns the saved file. Each
-    entry's metadata says where its labels came from (``"frame"`` or ``"segmenter <id>"``)."""
+    entry's metadata says where its labels came from (``"frame"`` or ``"segmenter <id>"``). ``turns`` (and
+    ``turn_margin``, default ``PlaceDB``'s) give a new database turned views; ``append`` keeps the file's
+    and refuses other ``turns``."""
     out = Path(out)
     if out.exists() and not (append or force):
         raise ValueError(f"{out} exists: pass --append to add to it or --force to replace it")
     _check_spacing(place_spacing)
     embedder = Embedder(model or default_model_path())
     ds = open_frames(dataset, conditions, cameras, sequences)
-    db = (
-        PlaceDB.load(out, model_id=embedder.model_id)
-        if append and out.exists()
-        else PlaceDB(embedder.dim, embedder.model_id, dtype)
-    )
+    if append and out.exists():
+        db = PlaceDB.load(out, model_id=embedder.model_id)
+        asked = check_turns(turns) if turns is not None else db.turns
+        if asked != db.turns or (turn_margin is not None and turn_margin != db.turn_margin):
+            raise ValueError(
+                f"{out} keeps turns {list(db.turns)} with margin {db.turn_margin:g}; --append cannot change them "
+                "(rebuild with --force)"
+            )
+    else:
+        margin = {} if turn_margin is None else {"turn_margin": turn_margin}
+        db = PlaceDB(embedder.dim, embedder.model_id, dtype, tuple(turns or ()), **margin)
     first = 1 + max(int(db.places.max()) if len(db) else -1, max((r.meta.place for r in ds.records), default=-1))
     derived = places_from_poses(ds, place_spacing, first)
     own = np.array([r.meta.place for r in ds.records], dtype=np.int64)
@@ -420,6 +434,16 @@ def _metrics(
     return out, curve
 
 
+def _angles(text: str) -> tuple[float, ...]:
+    """``--turns``: comma-separated degrees."""
+    try:
+        return check_turns([float(t) for t in text.split(",") if t.strip()])
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: {exc}" if "turn" in str(exc) else f"{text!r} is not a list of degrees"
+        ) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG, description="Build, inspect and evaluate place databases (places.npz) with an ONNX model."
@@ -455,6 +479,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="M",
         help="frames without a place id but with a pose (recordings) get a place every M metres of camera path "
         "(default 5)",
+    )
+    b.add_argument(
+        "--turns",
+        type=_angles,
+        metavar="DEG[,DEG...]",
+        help="also enroll each frame as seen from its camera turned by these angles (degrees, left positive; "
+        "e.g. 30,-30 or --turns=-30,30), so queries from a camera turned that way find it",
+    )
+    b.add_argument(
+        "--turn-margin",
+        type=float,
+        metavar="S",
+        help="what a turned view's similarity is lowered by, so a straight view wins a near tie "
+        f"(default {PlaceDB.DEFAULT_TURN_MARGIN:g})",
     )
     g = b.add_mutually_exclusive_group()
     g.add_argument("--append", action="store_true", help="add to an existing database (same model)")
@@ -519,9 +557,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 args.segmenter,
                 args.class_map,
                 args.place_spacing,
+                args.turns,
+                args.turn_margin,
             )
             s = PlaceDB.load(path).summary()
-            print(f"wrote {path}: {s['entries']} entries of {s['places']} places (model {s['model_id']})")
+            turned = f", turned views {s['turns']}" if s["turns"] else ""
+            print(f"wrote {path}: {s['entries']} entries of {s['places']} places (model {s['model_id']}{turned})")
         elif args.command == "info":
             s = PlaceDB.load(args.db or default_db_path()).summary()
             if args.json:

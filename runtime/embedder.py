@@ -24,9 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
+from vpr.runtime.frame import Intrinsics
 from vpr.runtime.graph import GraphConfig, SceneGraph, feature_names, pad_batch
 from vpr.runtime.json_fields import check_format_fields
 from vpr.runtime.onnx_model import METADATA_KEY, InfoField, open_session, read_metadata
+from vpr.runtime.turn import Lens, TurnColumns, turn_graphs
 
 # METADATA_KEY and open_session are imported from here by the export side, the benchmarks and tests.
 __all__ = [
@@ -172,6 +174,31 @@ class Embedder:
     def embed_padded(self, features: np.ndarray, mask: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
         """Embeddings [B, D] of already padded inputs."""
         return self.session.run(["embedding"], {"features": features, "mask": mask, "adjacency": adjacency})[0]
+
+    def embed_turned(self, graph: SceneGraph, turns: Sequence[float], intrinsics: Intrinsics) -> np.ndarray:
+        """Embeddings [T, D] of ``graph`` as seen from its camera (``intrinsics``) turned by each of ``turns``
+        degrees, left positive (``vpr.runtime.turn``): a place database's turned views.
+
+        Raises:
+            ValueError: if the model's features do not move when the camera turns (``invariant``).
+        """
+        cols = TurnColumns.of(self.info.feature_names)
+        if not cols.moves:
+            raise ValueError(
+                f"model {self.model_id}'s features ({self.graph_config.features}) do not move when the camera "
+                "turns: turned views would repeat the embedding; build the database without turns"
+            )
+        p = self.pad([graph])
+        t = len(turns)
+        x, m, a = turn_graphs(
+            np.repeat(p["features"], t, 0),
+            np.repeat(p["mask"], t, 0),
+            np.repeat(p["adjacency"], t, 0),
+            np.radians(np.asarray(turns, np.float64)),
+            cols,
+            Lens.of_intrinsics(intrinsics, graph.image_size),
+        )
+        return self.embed_padded(x, m, a)
 
     def embed(self, graphs: SceneGraph | Sequence[SceneGraph], batch_size: int = 64) -> np.ndarray:
         """Unit-length embeddings [N, D] float32 of one or many graphs."""

@@ -50,6 +50,7 @@ from vpr.runtime.graph import SceneGraph, build_graph
 from vpr.runtime.metrics import match_probability
 from vpr.runtime.placedb import Match, PlaceDB
 from vpr.runtime.segmenter import Segmenter
+from vpr.runtime.turn import TurnColumns
 from vpr.runtime.verify import Structure, Verification, VerifyConfig, unchecked, verify
 
 # "segment" is 0 for a frame that brings its labels, "verify" 0 with verification off
@@ -184,6 +185,11 @@ def _check_db(db: PlaceDB, embedder: Embedder) -> None:
         )
     if db.dim != embedder.dim:
         raise ValueError(f"the place database holds {db.dim}-d embeddings, the model makes {embedder.dim}-d")
+    if db.turns and not TurnColumns.of(embedder.info.feature_names).moves:
+        raise ValueError(
+            f"the place database keeps turned views, but the model's features ({embedder.graph_config.features}) "
+            "do not move when the camera turns; rebuild it without turns"
+        )
 
 
 def _from_model(value: object, name: str, kind: str, stored: Callable[[], Any]) -> Any:
@@ -427,12 +433,20 @@ class Recognizer:
             out["stream"] = {"name": stream, "agreeing": int(sx["agreeing"])}
         return out
 
+    def turned_views(self, graph: SceneGraph, frame: Frame) -> np.ndarray | None:
+        """The turned embeddings [T, D] of a frame's ``graph`` that an entry of this database keeps
+        (``PlaceDB``'s ``turns``), None for a database without turned views."""
+        turns = self.db.turns
+        return self.embedder.embed_turned(graph, turns, frame.intrinsics) if turns else None
+
     def enroll(self, frame: Frame, place: int, metadata: dict | None = None) -> int:
         """Add the frame to the database as a view of ``place`` (its pose too, if it has one, and its
-        scene structure for verification); returns the new entry id. The database is changed in memory
-        only: save it to keep it."""
+        scene structure for verification, and its turned views if the database keeps them: ``PlaceDB``'s
+        ``turns``); returns the new entry id. The database is changed in memory only: save it to keep it."""
         e, g, _, _ = self.embed(frame)
+        turned = self.turned_views(g, frame)
+        turned = None if turned is None else turned[None]
         poses = None if frame.pose is None else frame.pose[None]
         structure = Structure.of_graph(g)
         with self._lock:
-            return int(self.db.add(e[None], [place], poses, [metadata or {}], [structure])[0])
+            return int(self.db.add(e[None], [place], poses, [metadata or {}], [structure], turned)[0])

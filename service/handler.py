@@ -161,6 +161,7 @@ class Service:
             "verify": self.recognizer.verify_config is not None,
             "confidence_calibrated": self.recognizer.confidence_model is not None,
             "db_with_structure": with_structure,
+            "db_turns": list(self.ddb.db.turns),
         }
 
     def _need_labels(self, req: P.Request) -> None:
@@ -205,6 +206,7 @@ class Service:
             req.metadata,
             request_key=f"{client}:{req.id!r}",
             structure=Structure.of_graph(graph),  # kept for verification, across restarts and saves
+            turned=self.recognizer.turned_views(graph, req.frame),
         )
         timings["journal"] = 1e3 * (time.perf_counter() - t0) - sum(timings.values())
         return {

@@ -18,7 +18,8 @@ end is refused) are those of ``vpr.service.journal_file``.
               uint8, "struct_xyz" [N, 3] float32 (NaN: no depth), "struct_areas" [N] int32, "struct_boxes"
               [N, 4] int16 and "struct_image_size" [2] int32 (width, height). A record without the
               ``struct_*`` arrays (every record written before they existed) replays as an entry without
-              structure; a record with only some of them is a ValueError.
+              structure; a record with only some of them is a ValueError. An entry of a database with
+              turned views (``PlaceDB``'s ``turns``) also has "turned" [T, D] float64, its turned embeddings.
     remove    {"op": "remove", "count", "request_key"}; array "entry_ids" [M] int64: the ids the remove
               resolved to (a remove by places is journaled as the entry ids it removed, so replaying it
               never touches entries enrolled later)
@@ -295,12 +296,14 @@ class DurableDB:
         metadata: dict | None = None,
         request_key: str | None = None,
         structure: Structure | None = None,
+        turned: Any = None,
     ) -> tuple[int, bool]:
         """Enroll one [D] embedding of ``place`` (with an optional 4x4 camera-to-world ``pose``, a metadata
         dict and the frame's scene ``structure``, ``Structure.of_graph(graph)``, which geometric verification
         checks queries against), durably: it is validated, journaled and fsynced, then added. Returns
         ``(entry_id, duplicate)``. The structure is journaled with the entry, so it survives a restart (journal
         replay) and ``save``; an entry enrolled without one is found by its embedding but is unverifiable.
+        A database with turned views needs the entry's ``turned`` [T, D] embeddings (``PlaceDB.add``).
 
         With a ``request_key`` (e.g. ``f"{client_identity_hex}:{request_id}"``) seen before (among the last
         ``max_request_keys``, across restarts), nothing is enrolled and the original entry id is returned with
@@ -317,7 +320,9 @@ class DurableDB:
             seen = self._seen(key, "enroll")
             if seen is not None:
                 return seen, True
-            emb, place_id, pose_arr, meta, struct = self._validate_enroll(embedding, place, pose, metadata, structure)
+            emb, place_id, pose_arr, meta, struct, views = self._validate_enroll(
+                embedding, place, pose, metadata, structure, turned
+            )
             entry_id = self._db.next_id
             record = {
                 "op": "enroll",
@@ -332,8 +337,12 @@ class DurableDB:
                 arrays["pose"] = pose_arr
             if struct is not None:
                 arrays |= _structure_arrays(struct)
+            if views is not None:
+                arrays["turned"] = views
             self._journal.append(record, arrays)
-            ids = self._apply(lambda: self._db.add(emb, place_id, poses=pose_arr, metadata=[meta], structures=[struct]))
+            ids = self._apply(
+                lambda: self._db.add(emb, place_id, poses=pose_arr, metadata=[meta], structures=[struct], turned=views)
+            )
             assert ids.tolist() == [entry_id], f"the enroll got entry ids {ids.tolist()}, journaled as {entry_id}"
             self._remember(key, "enroll", entry_id)
             return entry_id, False
@@ -403,18 +412,21 @@ class DurableDB:
             raise
 
     def _validate_enroll(
-        self, embedding: Any, place: Any, pose: Any, metadata: Any, structure: Any
-    ) -> tuple[np.ndarray, int, np.ndarray | None, dict, Structure | None]:
+        self, embedding: Any, place: Any, pose: Any, metadata: Any, structure: Any, turned: Any
+    ) -> tuple[np.ndarray, int, np.ndarray | None, dict, Structure | None, np.ndarray | None]:
         """Run PlaceDB.add's checks on a scratch database; returns what to journal and add: the embedding as
-        float64 [D], the place id, the pose (float64 4x4) or None, the metadata's JSON round trip and the
-        structure in its stored dtypes (``placedb_format.canonical_structure``) or None."""
-        scratch = PlaceDB(self._db.dim, self._db.model_id, self._db.dtype)
-        scratch.add(embedding, place, poses=pose, metadata=metadata, structures=[structure])
+        float64 [D], the place id, the pose (float64 4x4) or None, the metadata's JSON round trip, the
+        structure in its stored dtypes (``placedb_format.canonical_structure``) or None, and the turned
+        embeddings as float64 [T, D] (None without turns)."""
+        db = self._db
+        scratch = PlaceDB(db.dim, db.model_id, db.dtype, db.turns, db.turn_margin)
+        scratch.add(embedding, place, poses=pose, metadata=metadata, structures=[structure], turned=turned)
         if len(scratch) != 1:
-            raise ValueError(f"enroll takes one [{self._db.dim}] embedding, got {len(scratch)}")
-        emb = np.asarray(embedding).astype(np.float64).reshape(self._db.dim)
+            raise ValueError(f"enroll takes one [{db.dim}] embedding, got {len(scratch)}")
+        emb = np.asarray(embedding).astype(np.float64).reshape(db.dim)
+        views = None if turned is None else np.asarray(turned).astype(np.float64).reshape(len(db.turns), db.dim)
         pose_arr = scratch.poses[0].copy() if scratch.has_pose[0] else None
-        return emb, int(scratch.places[0]), pose_arr, scratch.metadata[0], scratch.structures([0])[0]
+        return emb, int(scratch.places[0]), pose_arr, scratch.metadata[0], scratch.structures([0])[0], views
 
     def _seen(self, key: str | None, op: str) -> int | None:
         if key is None or key not in self._requests:
@@ -476,6 +488,7 @@ class DurableDB:
                     poses=arrays.get("pose"),
                     metadata=[record["metadata"]],
                     structures=[struct],
+                    turned=arrays.get("turned"),
                 )
             except ValueError as exc:
                 raise bad(f"(enroll of entry {entry_id}) cannot be applied: {exc}") from None

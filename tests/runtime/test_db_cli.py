@@ -187,3 +187,28 @@ def test_eval_of_an_old_database_reports_it_unverifiable(tiny_model, tiny_world,
     assert main(query) == 0
     m = json.loads(capsys.readouterr().out)
     assert m["database_with_structure"] == 0 and m["verified"] == 0.0 and m["recall@1"] == 1.0
+
+
+def test_build_with_turned_views_keeps_them_on_append_and_refuses_others(tiny_model, tiny_world, tmp_path, capsys):
+    db = tmp_path / "places.npz"
+    base = ["build", str(tiny_world), "--out", str(db), "--model", str(tiny_model), "--quiet", "--camera", "forward"]
+    assert main([*base, "--condition", "day", "--turns=-30,30", "--turn-margin", "0.05"]) == 0
+    assert "turned views [-30.0, 30.0]" in capsys.readouterr().out
+    places = PlaceDB.load(db)
+    assert places.turns == (-30.0, 30.0) and places.turn_margin == 0.05 and places.turned.shape[:2] == (2, 8)
+    assert main(["info", str(db), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["turns"] == [-30.0, 30.0]
+    before = db.read_bytes()
+    assert main([*base, "--condition", "night", "--append", "--turns", "30"]) == 2
+    assert "cannot change them" in capsys.readouterr().err and db.read_bytes() == before
+    assert main([*base, "--condition", "night", "--append"]) == 0  # the file's turns are kept
+    capsys.readouterr()
+    again = PlaceDB.load(db)
+    assert len(again) == 16 and again.turns == (-30.0, 30.0) and again.turned.shape[:2] == (2, 16)
+    args = ["--model", str(tiny_model), "--json", "--quiet", "--condition", "day", "--camera", "forward"]
+    assert main(["eval", str(tiny_world), "--db", str(db), *args]) == 0
+    assert json.loads(capsys.readouterr().out)["recall@1"] == 1.0  # the straight views still find themselves
+    for bad, message in (("0", "non-zero"), ("30,30", "distinct"), ("a", "not a list of degrees"), ("95", "between")):
+        with pytest.raises(SystemExit):
+            main([*base, "--condition", "day", "--force", "--turns", bad])
+        assert message in capsys.readouterr().err

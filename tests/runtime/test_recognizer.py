@@ -238,3 +238,23 @@ def test_fuse_position_averages_the_verified_views_near_the_best_one():
     alone, views, sigma = fuse_position(pose, _verification(True, 6.0, rmse_m=0.3, inliers=9), [], 5.0)
     assert views == 1 and sigma == pytest.approx(0.1)
     np.testing.assert_array_equal(alone, pose)
+
+
+def test_a_database_with_turned_views_enrolls_each_frames_turned_embeddings(tiny_model, frames):
+    from vpr.runtime.graph import build_graph
+
+    emb = Embedder(tiny_model)
+    db = PlaceDB(emb.dim, emb.model_id, turns=(30, -30))
+    rec = Recognizer(emb, db, k=2, verify=None)
+    for f in frames[:6]:
+        rec.enroll(f, f.meta.place)
+    assert db.turned.shape == (2, 6, emb.dim)
+    for i, f in enumerate(frames[:6]):
+        g = build_graph(f.labels, f.depth, f.intrinsics, emb.graph_config)
+        views = emb.embed_turned(g, (30, -30), f.intrinsics)
+        np.testing.assert_allclose(db.turned[:, i], views / np.linalg.norm(views, axis=1, keepdims=True), atol=1e-5)
+        assert not np.allclose(views[0], db.embeddings[i], atol=1e-3)  # a turn changes the embedding
+        # what the camera turned 30 degrees left would give scores the entry by its turned view, less the margin
+        sims = {m.entry_id: m.similarity for m in db.query(views[0], 6)}
+        assert sims[i] == pytest.approx(1 - db.turn_margin, abs=1e-5)
+    assert rec.recognize(frames[2]).matches[0].similarity == pytest.approx(1.0, abs=1e-4)  # straight: unchanged

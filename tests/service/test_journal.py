@@ -692,3 +692,23 @@ def test_an_invalid_structure_is_refused_before_journaling(db_path: Path) -> Non
         stored = ddb.db.structures([1])[0]
         assert stored.labels.dtype == np.uint8 and stored.xyz.dtype == np.float32
         assert_same_structure(stored, good)
+
+
+def test_turned_views_are_journaled_replayed_and_required(db_path: Path) -> None:
+    PlaceDB(D, MODEL, turns=(30, -30)).save(db_path)  # a database made with vpr-db build --turns
+    v, t = unit_vectors(3), unit_vectors(6, seed=1).reshape(3, 2, D)
+    with DurableDB(db_path, MODEL, D) as ddb:
+        for i in range(2):
+            assert ddb.enroll(v[i], i, turned=t[i]) == (i, False)
+        for bad, message in ((None, "keeps turned views"), (t[2, :1], "shape"), (np.zeros((2, D)), "zero")):
+            with pytest.raises(ValueError, match=message):
+                ddb.enroll(v[2], 2, turned=bad)
+        assert len(ddb.db) == 2
+    records = list(Journal.replay(journal_of(db_path)))
+    assert len(records) == 2 and records[0][1]["turned"].shape == (2, D)  # nothing invalid was journaled
+    with DurableDB(db_path, MODEL, D) as again:  # journal replay brings the views back
+        assert again.replayed == 2 and again.db.turns == (30.0, -30.0)
+        np.testing.assert_allclose(again.db.turned, t[:2].transpose(1, 0, 2), atol=1e-6)
+        assert again.db.query(t[1, 1], 1)[0].entry_id == 1
+        again.save()
+    np.testing.assert_allclose(PlaceDB.load(db_path).turned, t[:2].transpose(1, 0, 2), atol=1e-6)

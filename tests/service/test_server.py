@@ -629,3 +629,33 @@ def test_vpr_query_viz_draws_each_frames_best_match(server, frames, tiny_world, 
     assert query_main(["--connect", server.endpoint, *files, "--viz", str(tmp_path / "one")]) == 0
     assert json.loads(capsys.readouterr().out)["details"] is not None
     assert (tmp_path / "one" / "query-000.png").is_file() and drawn_with[-1] == (True, False)
+
+
+def test_frames_enrolled_through_the_service_into_a_turned_database_keep_their_turned_views(
+    tiny_model, tmp_path, frames
+):
+    from vpr.runtime.embedder import Embedder
+    from vpr.runtime.graph import build_graph
+
+    emb = Embedder(tiny_model)
+    db = tmp_path / "places.npz"
+    PlaceDB(emb.dim, emb.model_id, turns=(25, -25)).save(db)
+    cfg = ServeConfig(bind="tcp://127.0.0.1:0", workers=1)
+    srv = Server(open_service(tiny_model, db, cfg, use_segmenter=False), cfg)
+    srv.start()
+    try:
+        with _client(srv.endpoint) as c:
+            for f in frames[:3]:
+                _send(c, f, "enroll", place=f.meta.place, pose=f.pose)
+            assert _send(c, frames[1], k=1)["matches"][0]["entry_id"] == 1
+            assert c.info()["db_turns"] == [25.0, -25.0]
+            c.save()
+    finally:
+        srv.stop(save=False)
+    saved = PlaceDB.load(db)
+    assert saved.turns == (25.0, -25.0) and saved.turned.shape == (2, 3, emb.dim)
+    for i, f in enumerate(frames[:3]):
+        views = emb.embed_turned(
+            build_graph(f.labels, f.depth, f.intrinsics, emb.graph_config), (25, -25), f.intrinsics
+        )
+        np.testing.assert_allclose(saved.turned[:, i], views / np.linalg.norm(views, axis=1, keepdims=True), atol=1e-5)
