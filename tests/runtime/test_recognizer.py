@@ -258,3 +258,18 @@ def test_a_database_with_turned_views_enrolls_each_frames_turned_embeddings(tiny
         sims = {m.entry_id: m.similarity for m in db.query(views[0], 6)}
         assert sims[i] == pytest.approx(1 - db.turn_margin, abs=1e-5)
     assert rec.recognize(frames[2]).matches[0].similarity == pytest.approx(1.0, abs=1e-4)  # straight: unchanged
+
+
+def test_turned_views_are_refused_for_a_model_whose_features_do_not_move(tiny_model, frames):
+    from vpr.runtime.graph import build_graph, feature_names
+
+    emb = Embedder(tiny_model)
+    g = build_graph(frames[0].labels, frames[0].depth, frames[0].intrinsics, emb.graph_config)
+    cfg = replace(emb.graph_config, features="invariant")
+    # the same network, described as taking the invariant features: what an invariant model's metadata says
+    emb.info = replace(emb.info, feature_names=tuple(feature_names(cfg)), graph_config=cfg)
+    with pytest.raises(ValueError, match="do not move when the camera"):
+        emb.embed_turned(g, (30,), frames[0].intrinsics)
+    with pytest.raises(ValueError, match="rebuild it without turns"):
+        Recognizer(emb, PlaceDB(emb.dim, emb.model_id, turns=(30,)))
+    Recognizer(emb, PlaceDB(emb.dim, emb.model_id))  # without turns it is fine
