@@ -17,6 +17,8 @@ from vpr.runtime.embedder import Embedder
 from vpr.runtime.frame import Frame
 from vpr.runtime.graph import SceneGraph, build_graph
 from vpr.runtime.metrics import recall_at_k
+from vpr.runtime.placedb import PlaceDB
+from vpr.runtime.placedb_inputs import check_turns
 from vpr.runtime.readers import Dataset, SimDataset
 from vpr.runtime.segmenter import Segmenter
 
@@ -49,21 +51,27 @@ TARGETS = {("rgbd", "night"): 0.85, ("rgbd", "fog"): 0.80, ("rgbd", "yaw30"): 0.
 
 @dataclass(frozen=True)
 class System:
-    """A graph model and the segmenter whose labels it was trained on (``--system NAME=MODEL,SEG``)."""
+    """A graph model and the segmenter whose labels it was trained on (``--system NAME=MODEL,SEG``), and the
+    turned views its map keeps (``PlaceDB``'s ``turns``; ``--system NAME=MODEL,SEG,30,-30``)."""
 
     name: str
     model: Path
     segmenter: Path
+    turns: tuple[float, ...] = ()
 
 
 def parse_system(text: str) -> System:
-    """``--system NAME=MODEL.onnx,SEGMENTER.onnx`` as a ``System``."""
+    """``--system NAME=MODEL.onnx,SEGMENTER.onnx[,TURN,...]`` as a ``System`` (turns in degrees)."""
     try:
         name, paths = text.split("=", 1)
-        model, seg = paths.split(",", 1)
+        model, seg, *turns = paths.split(",")
+        angles = check_turns([float(t) for t in turns])
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected NAME=MODEL.onnx,SEGMENTER.onnx, got {text!r}") from None
-    return System(name, Path(model), Path(seg))
+        raise argparse.ArgumentTypeError(
+            f"expected NAME=MODEL.onnx,SEGMENTER.onnx[,TURN,...] (turns: distinct non-zero degrees within +-90), "
+            f"got {text!r}"
+        ) from None
+    return System(name, Path(model), Path(seg), angles)
 
 
 def traversal(ds: Dataset, index: int) -> str:
@@ -143,20 +151,34 @@ def run_world(
     emb: dict[tuple[str, str, str], np.ndarray] = {}
     places: dict[str, np.ndarray] = {}
     confusions: dict[tuple[Path, str], np.ndarray] = {}
+    maps: dict[tuple[str, str], PlaceDB] = {}  # the maps of systems with turned views
+    by_name = {s.name: s for s in systems}
     for name, frames in evaluation_parts(ds).items():
         graphs: dict[tuple[str, str], list] = {}
         for frame in tqdm(frames, total=len(frames), desc=f"{Path(ds.root).name} {name}", disable=not progress):
             for key, g in frame_graphs(frame, name, systems, embedders, segmenters, confusions).items():
-                graphs.setdefault(key, []).append(g)
+                graphs.setdefault(key, []).append((g, frame.intrinsics))
         places[name] = np.array([r.meta.place for r in frames.records])
         for (sname, lname), gs in graphs.items():
-            emb[(name, sname, lname)] = embedders[sname].embed(gs)
+            e = embedders[sname]
+            emb[(name, sname, lname)] = e.embed([g for g, _ in gs])
+            turns = by_name[sname].turns
+            if name == "map" and turns:
+                m = maps[(sname, lname)] = PlaceDB(e.dim, e.model_id, turns=turns)
+                turned = np.stack([e.embed_turned(g, turns, k) for g, k in gs])
+                m.add(emb[(name, sname, lname)], places[name], turned=turned)
     rows = []
     for s in systems:
         for lname in LABELS:
             db = emb[("map", s.name, lname)]
             for name in ROWS:
-                r = recall_at_k(emb[(name, s.name, lname)], places[name], db, places["map"], ks=(1, 5))
+                q = emb[(name, s.name, lname)]
+                if s.turns:
+                    found = maps[(s.name, lname)].places[maps[(s.name, lname)].query_batch(q, 5)[0]]
+                    hit = found == places[name][:, None]
+                    r = {f"recall@{k}": float(hit[:, :k].any(axis=1).mean()) for k in (1, 5)}
+                else:
+                    r = recall_at_k(q, places[name], db, places["map"], ks=(1, 5))
                 rows.append({"world": Path(ds.root).name, "seed": ds.info["seed"], "system": s.name,
                              "labels": lname, "row": name, **r})  # fmt: skip
     mious = [

@@ -52,7 +52,9 @@ def run(
     ``<impl>_mvps`` (million vectors scanned per second, single query), ``<impl>_batch_mvps`` (the same for a
     batch of 64 queries) for impl in ``float32``, ``float16``, ``faiss``; and with faiss ``ratio`` /
     ``batch_ratio`` (PlaceDB float32 throughput / faiss throughput) and ``top1_agree`` (fraction of queries
-    whose best entry is the same in PlaceDB and faiss).
+    whose best entry is the same in PlaceDB and faiss); ``turned_ms`` and ``turned_batch_mvps``: PlaceDB
+    float32 with two turned views per entry (``PlaceDB(turns=(30, -30))``, three rows scanned per entry;
+    throughput counted in entries).
     """
     import numpy as np
 
@@ -88,6 +90,15 @@ def run(
             if dtype == "float32":
                 top1 = db.query_batch(single, 1)[0][:, 0]
             del db
+        db = PlaceDB(dim, "bench", turns=(30, -30))
+        for s in range(0, n, 65536):
+            part = base[s : s + 65536]
+            views = np.stack([np.roll(part, 1, axis=1), np.roll(part, -1, axis=1)], axis=1)
+            db.add(part, np.arange(s, min(n, s + 65536)) // 10, turned=views)
+        db.query(single[0], k)
+        row["turned_ms"] = median_seconds(partial(db.query, k=k), single) * 1e3
+        row["turned_batch_mvps"] = BATCH * n / median_seconds(partial(db.query_batch, k=k), [batch] * batch_reps) / 1e6
+        del db
         if faiss is not None:
             index = faiss.IndexFlatIP(dim)
             index.add(base)
@@ -115,6 +126,7 @@ def table(results: list[dict[str, Any]]) -> str:
         ("float32_mvps", "f32 M/s", "{:.1f}"),
         ("float16_ms", "f16 ms", "{:.2f}"),
         ("float16_mvps", "f16 M/s", "{:.1f}"),
+        ("turned_ms", "f32 +2 turned views ms", "{:.2f}"),
     ]
     if with_faiss:
         cols += [
@@ -122,7 +134,11 @@ def table(results: list[dict[str, Any]]) -> str:
             ("faiss_mvps", "faiss M/s", "{:.1f}"),
             ("ratio", "f32/faiss", "{:.2f}"),
         ]
-    cols += [("float32_batch_mvps", "batch64 f32 M/s", "{:.1f}"), ("float16_batch_mvps", "batch64 f16 M/s", "{:.1f}")]
+    cols += [
+        ("float32_batch_mvps", "batch64 f32 M/s", "{:.1f}"),
+        ("float16_batch_mvps", "batch64 f16 M/s", "{:.1f}"),
+        ("turned_batch_mvps", "batch64 f32 +2 turned M/s", "{:.1f}"),
+    ]
     if with_faiss:
         cols += [
             ("faiss_batch_mvps", "batch64 faiss M/s", "{:.1f}"),

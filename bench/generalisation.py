@@ -55,7 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--system",
         type=parse_system,
         action="append",
-        help="NAME=MODEL.onnx,SEGMENTER.onnx (repeatable; default: the shipped model and segmenter)",
+        help="NAME=MODEL.onnx,SEGMENTER.onnx[,TURN,...] (repeatable; TURNs: the map's turned views in degrees, "
+        "vpr-db build --turns; default: the shipped model and segmenter)",
     )
     p.add_argument(
         "--train-seeds",
@@ -100,7 +101,10 @@ def report(
     presets = sorted({w.info["preset"] for w in worlds})
     command = " ".join(
         ["python bench/generalisation.py", *map(str, args.worlds)]
-        + [f"--system {s.name}={s.model},{s.segmenter}" for s in systems]
+        + [
+            f"--system {s.name}={','.join([str(s.model), str(s.segmenter), *(f'{t:g}' for t in s.turns)])}"
+            for s in systems
+        ]
         + [f"--out {args.out}"]
     )
     return [
@@ -114,7 +118,16 @@ def report(
         "`left` the second dawn drive's 90-degree left camera (no view shared with the map).",
         "- Embedding only (`--no-verify`): nearest map entry by cosine similarity; Recall@1 is the mean "
         "over the worlds with the min-max over them in brackets.",
-        "- Systems: " + "; ".join(f"`{n}`: model `{m}`, segmenter `{s}`" for n, (m, s) in ids.items()) + ".",
+        "- Systems: "
+        + "; ".join(
+            f"`{s.name}`: model `{ids[s.name][0]}`, segmenter `{ids[s.name][1]}`"
+            + (f", map with turned views {', '.join(f'{t:g}' for t in s.turns)} degrees" if s.turns else "")
+            for s in systems
+        )
+        + ".",
+        "- Turned views (`vpr-db build --turns`): each map frame is also embedded as seen from its camera turned "
+        "by those angles; a map entry scores its best view, a turned one lowered by the database's turn margin "
+        "(`PlaceDB.DEFAULT_TURN_MARGIN`, chosen on a development world, seed 41).",
         "",
         "## RGB-D only (map and queries labelled by the system's segmenter)",
         "",

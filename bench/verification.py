@@ -33,6 +33,7 @@ from vpr.runtime.db_cli import evaluate_recognizer
 from vpr.runtime.embedder import Embedder
 from vpr.runtime.metrics import PRCurve
 from vpr.runtime.placedb import PlaceDB
+from vpr.runtime.placedb_inputs import check_turns
 from vpr.runtime.readers import Dataset, SimDataset, open_dataset
 from vpr.runtime.recognizer import STAGES, Recognizer
 from vpr.runtime.segmenter import Segmenter
@@ -79,13 +80,13 @@ def cost_pass(emb: Embedder, seg: Segmenter, db: PlaceDB, source: str, frames: d
 
 
 def run_world(
-    ds: Dataset, emb: Embedder, seg: Segmenter, progress: bool
+    ds: Dataset, emb: Embedder, seg: Segmenter, progress: bool, turns: tuple[float, ...] = ()
 ) -> tuple[list[dict], dict, dict[str, list[dict]]]:
     """Every (labels, query, mode) row of one world, the PR curves by (labels, query, mode) and the cost
-    pass's timings by labels (``cost_pass`` on every second query frame)."""
+    pass's timings by labels (``cost_pass`` on every second query frame); ``turns``: the map's turned views."""
     rows, curves, costs = [], {}, {}
     for lname, source in LABELS.items():
-        db = PlaceDB(emb.dim, emb.model_id)
+        db = PlaceDB(emb.dim, emb.model_id, turns=turns)
         enroller = Recognizer(emb, db, segmenter=seg, labels=source)
         for frame in ds.select(conditions={MAP[0]}, cameras={MAP[1]}):
             enroller.enroll(frame, frame.meta.place)
@@ -185,6 +186,13 @@ def main() -> int:
     p.add_argument("--segmenter", type=Path, default=default_segmenter_path(), help="ONNX segmenter")
     p.add_argument("--out", type=Path, default=Path("bench/verification.md"), help="markdown results")
     p.add_argument("--progress", action="store_true", help="progress bars")
+    p.add_argument(
+        "--turns",
+        type=lambda t: check_turns([float(v) for v in t.split(",")]),
+        default=(),
+        metavar="DEG[,DEG...]",
+        help="give the map turned views (vpr-db build --turns), to see what they cost straight queries",
+    )
     args = p.parse_args()
 
     emb = Embedder(args.model, threads=1)
@@ -199,12 +207,12 @@ def main() -> int:
     costs: dict[str, list[dict]] = {lname: [] for lname in LABELS}
     pngs = []
     for ds in worlds:
-        wrows, curves, wcosts = run_world(ds, emb, seg, args.progress)
+        wrows, curves, wcosts = run_world(ds, emb, seg, args.progress, args.turns)
         rows += wrows
         for lname, c in wcosts.items():
             costs[lname] += c
         for lname in LABELS:
-            png = args.out.with_name(f"verification-{Path(ds.root).name}-{lname}.png")
+            png = args.out.with_name(f"{args.out.stem}-{Path(ds.root).name}-{lname}.png")
             title = f"{Path(ds.root).name}: {'RGB-D only (segmenter labels)' if lname == 'rgbd' else 'exact labels'}"
             pngs.append(plot({(q, m): c for (ln, q, m), c in curves.items() if ln == lname}, title, png))
     minutes = (time.time() - t0) / 60
@@ -212,12 +220,20 @@ def main() -> int:
     lines = [
         *head(
             "Verified localisation (`bench/verification.py`)",
-            f"python bench/verification.py {' '.join(str(w) for w in args.worlds)} --out {args.out}",
+            f"python bench/verification.py {' '.join(str(w) for w in args.worlds)}"
+            + (f" --turns={','.join(f'{t:g}' for t in args.turns)}" if args.turns else "")
+            + f" --out {args.out}",
             minutes,
         ),
         f"- Worlds: `small` preset, seeds {', '.join(map(str, seeds))} (the graph model and the segmenter were "
         "trained on the `small` worlds of seeds 201-204 and calibrated on seed 31). Map: the `dawn`/`forward` "
-        "traversal (400 frames, 40 places); 400 queries per row.",
+        "traversal (400 frames, 40 places)"
+        + (
+            f", with turned views {', '.join(f'{t:g}' for t in args.turns)} degrees (`vpr-db build --turns`)"
+            if args.turns
+            else ""
+        )
+        + "; 400 queries per row.",
         f"- Model `{emb.model_id}`, segmenter `{seg.info.model_id}`; confidence calibrated on "
         + (f"`{fitted['dataset']}` ({fitted['frames']} query frames)" if fitted else "nothing (uncalibrated)")
         + ".",

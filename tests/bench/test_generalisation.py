@@ -39,3 +39,24 @@ def test_every_row_is_measured_for_both_label_sources(revisits, tiny_model, tiny
         gen.traversal(ds, 7)
     assert 201 in gen.training_seeds() and 31 in gen.training_seeds()
     assert set(gen.training_seeds()) == TRAINING_SEEDS  # the seeds bench/recordings.py and verification.py refuse
+
+
+def test_systems_with_turned_views_are_parsed_and_measured(revisits, tiny_model, tiny_segmenter):
+    import argparse
+
+    from vpr.baselines import generalisation as gen
+    from vpr.runtime.readers import open_dataset
+
+    ds = open_dataset(revisits)
+    straight = gen.System("straight", tiny_model, tiny_segmenter)
+    turned = gen.parse_system(f"turned={tiny_model},{tiny_segmenter},30,-30")
+    assert turned.turns == (30.0, -30.0) and gen.parse_system(f"s={tiny_model},{tiny_segmenter}").turns == ()
+    for bad in (f"t={tiny_model},{tiny_segmenter},0", f"t={tiny_model},{tiny_segmenter},95", f"t={tiny_model}"):
+        with pytest.raises(argparse.ArgumentTypeError, match="TURN"):
+            gen.parse_system(bad)
+    systems = [straight, turned]
+    rows, _ = gen.run_world(ds, systems, *gen.open_systems(systems), progress=False)
+    assert {(r["system"], r["labels"], r["row"]) for r in rows} == {
+        (s.name, lab, row) for s in systems for lab in gen.LABELS for row in gen.ROWS
+    }
+    assert all(0.0 <= r["recall@1"] <= r["recall@5"] <= 1.0 for r in rows)
