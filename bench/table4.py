@@ -47,6 +47,8 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import signal
+import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -166,6 +168,9 @@ def main() -> None:
         return (row, overrides, seed, str(args.graphs), str(runs_dir), epochs, args.patience, setting, small)
 
     results: list[dict] = []
+    # SIGTERM (kill, a job scheduler) exits through the pool's context manager, which terminates the
+    # workers; the default action would end this process alone and leave them training as orphans
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     with mp.get_context("spawn").Pool(args.workers) as pool:
         if args.search:
             planned = len(rows) * (len(SEARCH) + args.seeds - (args.search_epochs == args.epochs))
@@ -184,6 +189,11 @@ def main() -> None:
             jobs += [job(r, s, "mixed") for s in range(1, args.seeds) for r in rows]
             _run_all(pool, jobs, results, rows, args, len(jobs))
     print(args.out.with_suffix(".md").read_text())
+
+
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    """The SIGTERM handler: exit (SystemExit), so that ``with Pool`` terminates the workers."""
+    sys.exit(128 + signum)
 
 
 def _run_all(pool: object, jobs: list[tuple], results: list[dict], rows: list[str], args, planned: int) -> None:
