@@ -105,6 +105,14 @@ class TrainConfig:
     turn_fov_deg: float = field(
         default=90.0, metadata=option(help="horizontal field of view of the training camera (vpr-sim: 90)")
     )
+    #: a checkpoint to start from (its weights; the metric loss's proxies start at its class means)
+    init: str = field(
+        default="",
+        metadata=option(
+            help="start from this vpr-train checkpoint's weights (a fine-tune): the same graphs' classes and "
+            "features, the same network"
+        ),
+    )
 
     def __post_init__(self) -> None:
         for name, (ok, what) in _LIMITS.items():
@@ -257,6 +265,8 @@ def train(
         embedding_dim=cfg.embedding_dim,
     )
     net = GraphVPRNet(mcfg)
+    if cfg.init:
+        _start_from(net, Path(cfg.init), data)
     t0 = time.perf_counter()
     history, best_epoch = fit(net, sets, cfg, data.names, progress)
     metrics = evaluate(net, sets, data)
@@ -289,6 +299,34 @@ def train(
     return path
 
 
+def _start_from(net: GraphVPRNet, path: Path, data: GraphSplit) -> None:
+    """Load ``path``'s weights into ``net`` (``TrainConfig.init``); ValueError naming what differs if the
+    checkpoint is of another network, other feature columns or other classes."""
+    ckpt = read_checkpoint(path)
+    if list(ckpt["feature_names"]) != list(data.names):
+        raise ValueError(f"{path} was trained on other feature columns: {ckpt['feature_names']} against {data.names}")
+    theirs = ModelConfig(**ckpt["model_config"])
+    if theirs != net.config:
+        diff = {k: (v, getattr(net.config, k)) for k, v in asdict(theirs).items() if v != getattr(net.config, k)}
+        raise ValueError(f"{path} is another network (checkpoint, this run): {diff}")
+    if list(ckpt["class_to_place"]) != list(data.class_to_place):
+        raise ValueError(f"{path} was trained on other classes (places or split): retrain it on these graphs")
+    net.load_state_dict(ckpt["state_dict"])
+
+
+def _initial_proxies(net: GraphVPRNet, train: PaddedSet, cfg: TrainConfig) -> torch.Tensor:
+    """The metric loss's class proxies to start with: random, or for a fine-tune (``init``) the unit means
+    of each class's embeddings by the starting weights (random proxies would first pull a trained
+    embedding apart)."""
+    if not cfg.init:
+        return torch.randn(net.config.num_classes, cfg.embedding_dim) * 0.1
+    emb, _ = predict(net, train)
+    sums = torch.zeros(net.config.num_classes, cfg.embedding_dim).index_add_(
+        0, torch.from_numpy(train.target), torch.from_numpy(emb)
+    )
+    return F.normalize(sums, dim=-1)
+
+
 def fit(
     net: GraphVPRNet, sets: dict[str, PaddedSet], cfg: TrainConfig, names: list[str], progress: bool = True
 ) -> tuple[list[dict[str, float]], int]:
@@ -299,7 +337,7 @@ def fit(
     gen = torch.Generator().manual_seed(cfg.seed)
     metric = [i for i, n in enumerate(names) if n in METRIC_COLUMNS]
     turn = TurnColumns.of(names)
-    proxies = torch.nn.Parameter(torch.randn(net.config.num_classes, cfg.embedding_dim) * 0.1)
+    proxies = torch.nn.Parameter(_initial_proxies(net, sets["train"], cfg))
     # fused: one kernel for every tensor's update (the default on a CPU loops over the ~60 tensors, and
     # took a third of a GSAP step; bench/training_speed.md)
     opt = torch.optim.Adam([*net.parameters(), proxies], lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)

@@ -286,3 +286,31 @@ def test_predict_returns_each_graph_in_its_own_row(tiny_dense_graphs):
         one, one_logp = predict(net, data.pad(np.array([i])))
         np.testing.assert_allclose(emb[i], one[0], rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(logp[i], one_logp[0], rtol=1e-4, atol=1e-5)
+
+
+def test_a_fine_tune_starts_from_the_checkpoint_and_refuses_another_network(
+    tiny_dense_graphs, tiny_checkpoint, tmp_path
+):
+    from dataclasses import replace
+
+    from vpr.models.checkpoint import read_checkpoint
+    from vpr.models.train import TrainConfig, train
+
+    start = read_checkpoint(tiny_checkpoint)
+    base = TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=1, patience=1, lr=1e-9)
+    tuned = read_checkpoint(
+        train(tiny_dense_graphs, tmp_path / "ft", replace(base, init=str(tiny_checkpoint)), progress=False)
+    )
+    fresh = read_checkpoint(train(tiny_dense_graphs, tmp_path / "fresh", base, progress=False))
+    weights = [k for k, v in start["state_dict"].items() if v.dtype.is_floating_point and "running" not in k]
+    # an almost-zero learning rate: the fine-tune keeps the starting weights; a fresh run has its own
+    assert all(torch.allclose(tuned["state_dict"][k], start["state_dict"][k], atol=1e-6) for k in weights)
+    assert not all(torch.allclose(fresh["state_dict"][k], start["state_dict"][k], atol=1e-3) for k in weights)
+    # it starts where the checkpoint was, not at chance: its test accuracy is the checkpoint's
+    assert tuned["metrics"]["test_accuracy"] == pytest.approx(start["metrics"]["test_accuracy"], abs=0.02)
+    assert tuned["train_config"]["init"] == str(tiny_checkpoint)
+    with pytest.raises(ValueError, match=r"another network.*hidden"):
+        train(tiny_dense_graphs, tmp_path / "bad", replace(base, hidden=64, init=str(tiny_checkpoint)), progress=False)
+    with pytest.raises(ValueError, match="other feature columns"):
+        cfg = replace(base, features="geometric", init=str(tiny_checkpoint))
+        train(tiny_dense_graphs, tmp_path / "bad2", cfg, progress=False)
