@@ -16,7 +16,8 @@ interrupted run resumes; ``--force`` redoes everything):
 3. ``build_training_graphs``: one graph file per training world, of a fine-tuned segmenter's labels
    (``graph_labels``: the first fine-tune's by default), so that the model learns on the kind of labels
    it will see at run time.
-4. ``train_default_model``: the graph model on all of them (places kept apart per world), exported
+4. ``train_default_model``: the graph model on all of them (places kept apart per world), optionally
+   (``finetune``) fine-tuned from its weights at a lower learning rate (``vpr-train --init``), exported
    with the real-graph parity check and the match-score calibration.
 5. ``calibrate_default``: the verified-match confidence (``vpr-calibrate``) on the calibration world.
 6. ``build_demo_db``: the demo database of the ``tiny`` world's ``day``/``forward`` frames, RGB-D only.
@@ -62,6 +63,10 @@ def _training_worlds() -> tuple[SimConfig, ...]:
     return tuple(sim_preset("small", seed=s, cameras=cams[i % 2]) for i, s in enumerate((201, 202, 203, 204)))
 
 
+#: the fine-tune tried as ``Recipe.finetune`` on 2026-12-16 (``replace(Recipe(), finetune=FINETUNE_TRIAL)``)
+FINETUNE_TRIAL = TrainConfig(epochs=10, patience=6, lr=3e-4, node_drop=0.1, scale_jitter=0.05, turn_deg=30.0)
+
+
 @dataclass(frozen=True)
 class Recipe:
     """Everything that decides the shipped defaults (the defaults are what made the shipped files)."""
@@ -97,6 +102,10 @@ class Recipe:
     train: TrainConfig = field(
         default_factory=lambda: TrainConfig(epochs=30, patience=6, node_drop=0.1, scale_jitter=0.05, turn_deg=30.0)
     )
+    #: ``train``'s model fine-tuned from its weights with this (its ``init`` is set by the recipe) is shipped
+    #: instead; None (the default, which made the shipped model) ships ``train``'s. A 10-epoch fine-tune at
+    #: lr 3e-4 (``FINETUNE_TRIAL``) was tried on 2026-12-16 and not shipped (``docs/default-model.md``).
+    finetune: TrainConfig | None = None
     workers: int | None = None  # processes for rendering and graphs (default: one per core)
 
     def __post_init__(self) -> None:
@@ -204,11 +213,23 @@ def build_training_graphs(
 def train_default_model(
     recipe: Recipe, graphs: list[Path], work: Path, force: bool = False, progress: bool = True
 ) -> Path:
-    """The graph model, trained on every training world and exported: ``work/default.onnx``."""
+    """The graph model, trained on every training world (``work/model``), fine-tuned from its weights
+    when ``recipe.finetune`` is set (``work/model-finetune``) and exported: ``work/default.onnx``."""
 
     def make(onnx: Path) -> None:
         files = [str(g) for g in graphs]
-        ckpt = train(files, work / "model", replace(recipe.train, features=recipe.features), progress=progress)
+        ckpt = _unless_done(
+            work / "model" / "checkpoint.pt",
+            force,
+            lambda _: train(files, work / "model", replace(recipe.train, features=recipe.features), progress=progress),
+        )
+        if recipe.finetune is not None:
+            cfg = replace(recipe.finetune, features=recipe.features, init=str(ckpt))
+            ckpt = _unless_done(
+                work / "model-finetune" / "checkpoint.pt",
+                force,
+                lambda _: train(files, work / "model-finetune", cfg, progress=progress),
+            )
         export_model(ckpt, onnx, graphs=files)
 
     return _unless_done(work / MODEL, force, make)
@@ -225,7 +246,8 @@ def train_ensemble(
 ) -> Path:
     """``ensemble_labels``' members, each trained as the shipped model on graphs of that segmenter of
     ``chain`` (``work/graphs-seg<i>``, ``work/model-seg<i>``), exported with the shipped model's
-    checkpoint (``work/model``, trained on ``graphs``) as one ensemble: ``work/ensemble.onnx``."""
+    checkpoint before its fine-tune (``work/model``, trained on ``graphs`` as the members are: the
+    ensemble measured in ``bench/generalisation.md``) as one ensemble: ``work/ensemble.onnx``."""
     cfg = replace(recipe.train, features=recipe.features)
     members = []
     for index in recipe.ensemble_labels:

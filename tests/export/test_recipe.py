@@ -39,6 +39,7 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
             (SegTrainConfig(input="rgbd", epochs=1, batch_size=4, val_frames=8, lr=5e-5, threads=1), 2),
         ),
         train=TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=2, patience=2, node_drop=0.1),
+        finetune=TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=1, patience=1, lr=3e-4),
         ensemble_labels=(2,),
         workers=1,
     )
@@ -76,11 +77,17 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
     # the training graphs are of the first fine-tune's labels (Recipe.graph_labels = 1)
     assert graphs and all(GraphDataset.load(g).labels == f"segmenter {first}" for g in graphs)
     assert [w["seed"] for w in log["recipe"]["train_worlds"]] == [61, 62]
-    # the ensemble: the shipped model and one trained on graphs of the shipped segmenter's labels
+    # with Recipe.finetune set, the shipped model is the first one fine-tuned from its weights
+    from vpr.models.checkpoint import read_checkpoint
+
+    tuned = read_checkpoint(tmp_path / "work" / "model-finetune" / "checkpoint.pt")
+    assert tuned["train_config"]["init"] == str(tmp_path / "work" / "model" / "checkpoint.pt")
+    assert tuned["train_config"]["lr"] == 3e-4
+    # the ensemble: the model before its fine-tune and one trained on graphs of the shipped segmenter's labels
     ens = Embedder(files["ensemble.onnx"])
     assert ens.info.embedding_dim == 64 and ens.info.raw.get("verification")
     members = [m["model_id"] for m in ens.info.raw["ensemble"]]
-    assert len(members) == 2 and members[0] == emb.model_id != members[1]
+    assert len(members) == 2 and emb.model_id not in members and members[0] != members[1]
     member_graphs = sorted((tmp_path / "work" / "graphs-seg2").glob("*.npz"))
     assert member_graphs and all(GraphDataset.load(g).labels == f"segmenter {seg.info.model_id}" for g in member_graphs)
     # A second run finds every step's output and redoes nothing.
