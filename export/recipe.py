@@ -63,8 +63,11 @@ def _training_worlds() -> tuple[SimConfig, ...]:
     return tuple(sim_preset("small", seed=s, cameras=cams[i % 2]) for i, s in enumerate((201, 202, 203, 204)))
 
 
-#: the fine-tune tried as ``Recipe.finetune`` on 2026-12-16 (``replace(Recipe(), finetune=FINETUNE_TRIAL)``)
-FINETUNE_TRIAL = TrainConfig(epochs=10, patience=6, lr=3e-4, node_drop=0.1, scale_jitter=0.05, turn_deg=30.0)
+#: the graph model's training (``Recipe.train``)
+TRAIN = TrainConfig(epochs=30, patience=6, node_drop=0.1, scale_jitter=0.05, turn_deg=30.0)
+#: the fine-tune tried as ``Recipe.finetune`` on 2026-12-16 (``replace(Recipe(), finetune=FINETUNE_TRIAL)``):
+#: ``TRAIN``'s loss and augmentation, 10 epochs at lr 3e-4
+FINETUNE_TRIAL = replace(TRAIN, epochs=10, lr=3e-4)
 
 
 @dataclass(frozen=True)
@@ -99,9 +102,7 @@ class Recipe:
     #: time for two). ``(2,)`` rebuilds the ensemble of ``bench/generalisation.md``.
     ensemble_labels: tuple[int, ...] = ()
     features: str = "full"
-    train: TrainConfig = field(
-        default_factory=lambda: TrainConfig(epochs=30, patience=6, node_drop=0.1, scale_jitter=0.05, turn_deg=30.0)
-    )
+    train: TrainConfig = field(default_factory=lambda: TRAIN)
     #: ``train``'s model fine-tuned from its weights with this (its ``init`` is set by the recipe) is shipped
     #: instead; None (the default, which made the shipped model) ships ``train``'s. A 10-epoch fine-tune at
     #: lr 3e-4 (``FINETUNE_TRIAL``) was tried on 2026-12-16 and not shipped (``docs/default-model.md``).

@@ -17,6 +17,7 @@ from vpr.sim.config import preset
 
 
 def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
+    from vpr.models.checkpoint import read_checkpoint
     from vpr.models.seg_checkpoint import load_segmenter
     from vpr.runtime.embedder import Embedder
     from vpr.runtime.graph_dataset import GraphDataset
@@ -78,8 +79,6 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
     assert graphs and all(GraphDataset.load(g).labels == f"segmenter {first}" for g in graphs)
     assert [w["seed"] for w in log["recipe"]["train_worlds"]] == [61, 62]
     # with Recipe.finetune set, the shipped model is the first one fine-tuned from its weights
-    from vpr.models.checkpoint import read_checkpoint
-
     tuned = read_checkpoint(tmp_path / "work" / "model-finetune" / "checkpoint.pt")
     assert tuned["train_config"]["init"] == str(tmp_path / "work" / "model" / "checkpoint.pt")
     assert tuned["train_config"]["lr"] == 3e-4
