@@ -13,7 +13,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from vpr.sim.config import CAMERAS, CONDITIONS, PRESETS, SEASONS, SimConfig, preset
+from vpr.sim.config import CAMERAS, CONDITIONS, PRESETS, SEASONS, SimConfig, Variety, preset
 from vpr.sim.engine import ENGINES
 
 
@@ -83,6 +83,13 @@ def _generate_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="write no label images: an RGB-D-only dataset, as a robot records one (the runtime segments it)",
     )
+    p.add_argument(
+        "--variety",
+        action="store_true",
+        help="the seed also draws the world's layout and style (block size, road and sidewalk widths, building "
+        "heights and frontages, parks, trees, lamps, parked cars, pedestrians, facades) from sim.config.Variety's "
+        "ranges, instead of every seed sharing the preset's",
+    )
     p.add_argument("--workers", type=int, default=None, help="rendering processes (default: one per core)")
     p.add_argument(
         "--engine", choices=ENGINES, default="embree", help="ray engine: embree (fast), numpy (slow reference)"
@@ -104,6 +111,8 @@ def _contact_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:
     overrides: dict[str, object] = {"seed": args.seed, "labels": not args.no_labels}
+    if args.variety:
+        overrides["variety"] = Variety()
     for key in ("conditions", "seasons", "cameras", "lanes"):
         value = getattr(args, key)
         if value is not None:

@@ -10,6 +10,8 @@ import math
 import re
 from dataclasses import asdict, dataclass, field, replace
 
+import numpy as np
+
 #: Appearance conditions. Each traversal of the route is driven under one of them.
 CONDITIONS = ("day", "dawn", "night", "fog")
 #: Seasons change the vegetation (foliage colour and size, bare trees in winter) and the ground.
@@ -138,6 +140,73 @@ class WorldConfig:
     park_fraction: float = 0.18  # block sides that are parks (hedges, trees, benches) not buildings
     parking_occupancy: float = 0.5  # chance a kerbside parking slot holds a car, per traversal
     pedestrians_per_100m: float = 6.0
+    street_trees: float = 0.45  # chance of a tree on a sidewalk slot (every 9 m)
+    lamp_spacing: float = 24.0  # metres between street lamps along a kerb
+    brick_fraction: float = 0.5  # buildings with a brick facade (the others plain)
+    facade_tint: tuple[float, float, float] = (1.0, 1.0, 1.0)  # multiplies every facade colour
+    tree_scale: float = 1.0  # multiplies every tree's canopy radius
+
+
+@dataclass(frozen=True)
+class Variety:
+    """Ranges from which each seed draws its own street world (``SimConfig.variety``), so that worlds of
+    different seeds differ in layout and style as cities do, not only in where things stand.
+
+    Each field is the ``(low, high)`` of a uniform draw of the ``WorldConfig`` field of the same name,
+    except ``building_low``/``building_high`` (the ends of ``building_height``: low-rise to high-rise
+    districts), ``frontage_low``/``frontage_high`` (of ``building_frontage``) and ``facade_tint`` (one
+    factor per colour channel). ``lane_offset`` follows the road width (a fifth of it: 2.2 m on the
+    default 11 m road). The default ranges keep every preset's lanes on the road and its buildings under
+    30 m (the ``airsim`` camera flies at 40 m).
+    """
+
+    block: tuple[float, float] = (50.0, 80.0)
+    road_width: tuple[float, float] = (8.5, 14.0)
+    sidewalk_width: tuple[float, float] = (2.5, 5.0)
+    building_low: tuple[float, float] = (4.0, 10.0)
+    building_high: tuple[float, float] = (12.0, 30.0)
+    frontage_low: tuple[float, float] = (5.0, 10.0)
+    frontage_high: tuple[float, float] = (14.0, 30.0)
+    park_fraction: tuple[float, float] = (0.05, 0.4)
+    parking_occupancy: tuple[float, float] = (0.15, 0.85)
+    pedestrians_per_100m: tuple[float, float] = (1.0, 12.0)
+    street_trees: tuple[float, float] = (0.1, 0.8)
+    lamp_spacing: tuple[float, float] = (16.0, 36.0)
+    brick_fraction: tuple[float, float] = (0.0, 1.0)
+    facade_tint: tuple[float, float] = (0.75, 1.25)
+    tree_scale: tuple[float, float] = (0.7, 1.3)
+
+    def __post_init__(self) -> None:
+        for name, (lo, hi) in asdict(self).items():
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise ValueError(f"variety {name} must be a (low, high) range with low <= high, got ({lo}, {hi})")
+
+    def draw(self, seed: int, base: WorldConfig) -> WorldConfig:
+        """The world of ``seed``: ``base`` with every field this varies drawn from its range (the draw
+        depends on the seed and the ranges only, never on ``base``'s values of those fields)."""
+        rng = np.random.default_rng([seed, 9])
+
+        def u(r: tuple[float, float]) -> float:
+            return float(rng.uniform(*r))
+
+        road = u(self.road_width)
+        return replace(
+            base,
+            block=u(self.block),
+            road_width=road,
+            lane_offset=road / 5,
+            sidewalk_width=u(self.sidewalk_width),
+            building_height=(u(self.building_low), u(self.building_high)),
+            building_frontage=(u(self.frontage_low), u(self.frontage_high)),
+            park_fraction=u(self.park_fraction),
+            parking_occupancy=u(self.parking_occupancy),
+            pedestrians_per_100m=u(self.pedestrians_per_100m),
+            street_trees=u(self.street_trees),
+            lamp_spacing=u(self.lamp_spacing),
+            brick_fraction=u(self.brick_fraction),
+            facade_tint=(u(self.facade_tint), u(self.facade_tint), u(self.facade_tint)),
+            tree_scale=u(self.tree_scale),
+        )
 
 
 @dataclass(frozen=True)
@@ -156,11 +225,16 @@ class SimConfig:
     # 0 is the own lane, 3.0 the next lane towards the centre line (a revisit in another lane).
     lanes: tuple[float, ...] = (0.0,)
     labels: bool = True  # write label images; False: an RGB-D-only dataset, as a robot records one
+    #: None: every seed builds ``world``; a ``Variety``: ``world`` becomes this seed's draw from its ranges
+    #: (done on construction, so ``world`` and the written ``dataset.json`` hold the world actually built)
+    variety: Variety | None = None
     camera: CameraConfig = field(default_factory=CameraConfig)
     depth: DepthSensor = field(default_factory=DepthSensor)
     world: WorldConfig = field(default_factory=WorldConfig)
 
     def __post_init__(self) -> None:
+        if self.variety is not None:
+            object.__setattr__(self, "world", self.variety.draw(self.seed, self.world))
         self._check_traversals()
         self._check_lanes()
         self._check_sizes()

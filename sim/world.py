@@ -197,8 +197,9 @@ def _building_side(b: SceneBuilder, config: SimConfig, rng: np.random.Generator,
         height = rng.uniform(*w.building_height)
         setback = w.sidewalk_width + rng.choice([0.0, 0.0, 1.5, 3.0])
         color = BUILDING_COLORS[rng.integers(len(BUILDING_COLORS))]
-        color = tuple(float(v) for v in np.clip(np.array(color) * rng.uniform(0.85, 1.15), 0, 1))
-        mat = Material.BRICK if rng.random() < 0.5 else Material.PLAIN
+        tint = rng.uniform(0.85, 1.15) * np.array(w.facade_tint)
+        color = tuple(float(v) for v in np.clip(np.array(color) * tint, 0, 1))
+        mat = Material.BRICK if rng.random() < w.brick_fraction else Material.PLAIN
         c = side.point(t + front / 2, setback + depth / 2)
         b.box_on(c[0], c[1], z0, front, depth, height, C["building"], color, mat, side.yaw)
         cornice = tuple(float(v) for v in np.array(color) * 0.7)
@@ -279,7 +280,7 @@ def _gap(
         b.box_on(c[0], c[1], z0, gap - 0.3, 0.9, 1.3, C["hedge"], HEDGE[season], Material.FOLIAGE, side.yaw)
     else:
         tc = side.point(t + gap / 2, w.sidewalk_width + 2.0)
-        _tree(b, rng, tc, z0, season)
+        _tree(b, rng, tc, z0, season, w.tree_scale)
 
 
 def _park_side(b: SceneBuilder, config: SimConfig, rng: np.random.Generator, side: _Side, season: str) -> None:
@@ -297,16 +298,16 @@ def _park_side(b: SceneBuilder, config: SimConfig, rng: np.random.Generator, sid
         b.box_on(c[0], c[1], z0, length, 0.06, 1.4, C["fence"], (0.2, 0.22, 0.2), Material.PLAIN, side.yaw)
     for t in np.arange(margin + 3.0, side.length - margin - 2.0, rng.uniform(7.0, 11.0)):
         tc = side.point(t + rng.uniform(-1, 1), w.sidewalk_width + rng.uniform(3.0, 9.0))
-        _tree(b, rng, tc, z0, season)
+        _tree(b, rng, tc, z0, season, w.tree_scale)
     for t in np.arange(margin + 8.0, side.length - margin - 4.0, 17.0):
         _bench(b, side, t, w.sidewalk_width - 0.6, z0, facing_street=True)
 
 
-def _tree(b: SceneBuilder, rng: np.random.Generator, c: np.ndarray, z0: float, season: str) -> None:
+def _tree(b: SceneBuilder, rng: np.random.Generator, c: np.ndarray, z0: float, season: str, size: float) -> None:
     trunk_h = rng.uniform(2.0, 3.2)
     b.add(Kind.CYLINDER, (c[0], c[1], z0 + trunk_h / 2), (0.3, 0.3, trunk_h), C["vegetation"], (0.2, 0.14, 0.08))
     color, scale = FOLIAGE[season]
-    r = rng.uniform(1.4, 2.8) * scale
+    r = rng.uniform(1.4, 2.8) * scale * size
     tint = rng.uniform(0.85, 1.15)
     col = tuple(float(v) for v in np.clip(np.array(color) * tint, 0, 1))
     b.add(
@@ -337,7 +338,7 @@ def _furniture(
     w = config.world
     z0 = w.kerb_height
     kerb_off = 0.6
-    for t in np.arange(8.0 + 12.0 * lamp_phase, side.length - 6.0, 24.0):
+    for t in np.arange(8.0 + w.lamp_spacing / 2 * lamp_phase, side.length - 6.0, w.lamp_spacing):
         c = side.point(t, kerb_off)
         b.add(Kind.CYLINDER, (c[0], c[1], z0 + 3.0), (0.2, 0.2, 6.0), C["pole"], (0.3, 0.3, 0.32))
         arm = side.point(t, kerb_off - 0.6)
@@ -346,8 +347,8 @@ def _furniture(
         b.box_on(head[0], head[1], z0 + 5.7, 0.35, 0.6, 0.2, C["pole"], (0.9, 0.9, 0.85), Material.LAMP, side.yaw)
         lamps.append((head[0], head[1], z0 + 5.6))
     for t in np.arange(14.0, side.length - 10.0, 9.0):
-        if rng.random() < 0.45:
-            _tree(b, rng, side.point(t + rng.uniform(-1.5, 1.5), 1.3), z0, season)
+        if rng.random() < w.street_trees:
+            _tree(b, rng, side.point(t + rng.uniform(-1.5, 1.5), 1.3), z0, season, w.tree_scale)
         elif rng.random() < 0.08:
             _bench(b, side, t, 1.4, z0, facing_street=False)
     # A sign near the start of the side, a traffic light at the far corner.

@@ -40,3 +40,13 @@ def test_bad_arguments_exit_2_with_a_message(tmp_path, capsys):
     assert "unknown condition 'rain'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--preset", "enormous", "--out", str(tmp_path / "y")])
+
+
+def test_variety_flag_draws_the_seeds_world():
+    from vpr.sim.cli import _generate_parser, config_from_args
+    from vpr.sim.config import Variety, preset
+
+    args = _generate_parser().parse_args(["--preset", "small", "--seed", "4", "--out", "x", "--variety"])
+    assert config_from_args(args) == preset("small", seed=4, variety=Variety())
+    plain = _generate_parser().parse_args(["--preset", "small", "--seed", "4", "--out", "x"])
+    assert config_from_args(plain).variety is None

@@ -1,6 +1,8 @@
+from dataclasses import replace
+
 import pytest
 
-from vpr.sim.config import PRESETS, SimConfig, camera_key, camera_yaw_deg, preset
+from vpr.sim.config import PRESETS, SimConfig, Variety, WorldConfig, camera_key, camera_yaw_deg, preset
 
 
 def test_presets_have_the_sizes_the_docs_promise():
@@ -72,3 +74,39 @@ def test_config_is_hashable_and_json_ready():
     cfg = SimConfig()
     hash(cfg)
     assert cfg.to_json()["camera"]["width"] == 320
+
+
+def test_variety_draws_a_world_per_seed_within_its_ranges():
+    v = Variety()
+    worlds = [preset("small", seed=s, variety=v).world for s in range(20)]
+    assert preset("small", seed=3, variety=v).world == worlds[3]  # a seed always draws the same world
+    assert len({w.block for w in worlds}) == 20
+    for w in worlds:
+        assert v.block[0] <= w.block <= v.block[1]
+        assert v.building_low[0] <= w.building_height[0] <= w.building_height[1] <= v.building_high[1]
+        assert w.lane_offset == pytest.approx(w.road_width / 5)
+        assert all(v.facade_tint[0] <= t <= v.facade_tint[1] for t in w.facade_tint)
+    # Without variety every seed builds the preset's world.
+    assert preset("small", seed=5).world == preset("small", seed=6).world == WorldConfig()
+
+
+def test_variety_redraws_on_replace_and_keeps_the_fields_it_does_not_vary():
+    cfg = preset("small", seed=1, variety=Variety(), world=WorldConfig(kerb_height=0.2))
+    again = replace(cfg, seed=2)
+    assert again.world == preset("small", seed=2, variety=Variety(), world=WorldConfig(kerb_height=0.2)).world
+    assert again.world != cfg.world
+    assert again.world.kerb_height == 0.2
+    # A config rebuilt from its own drawn world and ranges is the same config.
+    assert replace(cfg) == cfg
+
+
+def test_variety_keeps_the_revisits_lanes_on_the_road():
+    for seed in range(200):  # the narrowest roads still have room for the next lane, 3 m to the left
+        preset("revisits", seed=seed, variety=Variety())
+    narrowest = Variety(road_width=(8.5, 8.5))
+    assert preset("revisits", seed=0, variety=narrowest).world.road_width == 8.5
+
+
+def test_bad_variety_ranges_are_refused_by_name():
+    with pytest.raises(ValueError, match="variety block must be a \\(low, high\\) range"):
+        Variety(block=(80.0, 50.0))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vpr.runtime.readers import SimDataset, open_dataset
-from vpr.sim.config import preset
+from vpr.sim.config import Variety, preset
 from vpr.sim.contact import contact_sheet
 from vpr.sim.generate import generate_dataset
 
@@ -127,3 +127,16 @@ def test_an_rgbd_only_dataset_has_the_same_images_and_no_labels(tiny, tmp_path):
     np.testing.assert_array_equal(np.isnan(a.depth), np.isnan(b.depth))
     assert a.meta.place == b.meta.place
     assert contact_sheet(out, tmp_path / "sheet.png").stat().st_size > 0
+
+
+def test_a_world_with_variety_is_written_deterministically_and_differs(tiny, tmp_path):
+    cfg = preset("tiny", seed=1, variety=Variety())
+    out = generate_dataset(cfg, tmp_path / "varied", workers=2, progress=False)
+    again = generate_dataset(cfg, tmp_path / "again", workers=1, progress=False)
+    assert _digest(again) == _digest(out)
+    old, new = _digest(tiny), _digest(out)
+    images = [name for name in new if name.endswith(".png") and "contact" not in name]
+    assert images and all(new[name] != old[name] for name in images)
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["config"]["world"]["block"] == cfg.world.block != preset("tiny").world.block
+    assert SimDataset(out).records[0].meta.place == SimDataset(tiny).records[0].meta.place
