@@ -23,8 +23,25 @@ OLD_PRESETS = {
 NOT_IN_AIRSIM = {CLASS_IDS[c] for c in ("sidewalk", "lane_marking", "pole", "pedestrian", "traffic_light")}
 
 
+#: Fields added to the config after those digests, with the values that build the worlds built before
+#: them (``vpr-sim --variety`` and the ``WorldConfig`` fields it varies, 2026-12-16): a preset must hold
+#: exactly these, and the digest is of the rest.
+ADDED_LATER = {"variety": None}
+ADDED_LATER_WORLD = {
+    "street_trees": 0.45,
+    "lamp_spacing": 24.0,
+    "brick_fraction": 0.5,
+    "facade_tint": [1.0, 1.0, 1.0],
+    "tree_scale": 1.0,
+}
+
+
 def _digest(name: str) -> str:
-    return hashlib.sha256(json.dumps(PRESETS[name].to_json(), sort_keys=True).encode()).hexdigest()
+    cfg = json.loads(json.dumps(PRESETS[name].to_json()))
+    for fields, values in ((cfg, ADDED_LATER), (cfg["world"], ADDED_LATER_WORLD)):
+        for key, value in values.items():
+            assert fields.pop(key) == value, f"{name}: {key}"
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()
 
 
 def test_airsim_is_the_papers_airsim_setting():
