@@ -88,7 +88,7 @@ def main() -> None:
         rows = per_condition(world, args.frames)
         w = world.world
         print(
-            f"{title}, {cfg.camera.width}x{cfg.camera.height}, one process, median of {args.frames} frames "
+            f"{title}, {world.camera.width}x{world.camera.height}, one process, median of {args.frames} frames "
             f"(block {w.block:.0f} m, road {w.road_width:.1f} m, buildings {w.building_height[0]:.0f}-"
             f"{w.building_height[1]:.0f} m)"
         )
@@ -99,7 +99,7 @@ def main() -> None:
                 f"{r['render_ms']:>10.1f} {r['write_ms']:>7.1f}"
             )
         per_frame = statistics.mean(r["render_ms"] + r["write_ms"] for r in rows) / 1e3
-        projected = cfg.num_frames * per_frame / cores
+        projected = world.num_frames * per_frame / cores
         print(f"projected {title} on {cores} cores: {projected / 60:.1f} min (target 15 min)\n")
     if args.full:
         with tempfile.TemporaryDirectory() as d:
