@@ -14,8 +14,13 @@ from torch import nn
 
 
 class DenseGINConv(nn.Module):
-    """GIN on the dense padded form; padded rows are zeroed again after the MLP (which maps 0 to a
+    """GIN on the dense padded form; padded rows are zero in the output (the MLP would map them to a
     non-zero vector through its biases).
+
+    The aggregation is one batched product over the padded form; the MLP, where nearly all the work is,
+    runs on the real rows alone (a batch of graphs of 20 to 80 nodes is mostly padding: 40.7 real nodes
+    per graph against 66 rows in `airsim` training batches). The exported graph (ONNX) multiplies every
+    row and masks after, the same numbers up to float rounding (``tests/models/test_layers.py``).
 
     Args:
         in_channels: node feature size F.
@@ -40,4 +45,9 @@ class DenseGINConv(nn.Module):
     def forward(self, x: torch.Tensor, adj: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         eps = self.eps if self.eps is not None else self.eps_fixed
         h = (1.0 + eps) * x + torch.bmm(adj, x)
-        return self.mlp(h) * mask.unsqueeze(-1)
+        if torch.onnx.is_in_onnx_export():  # a fixed graph for the runtime: every row, then the mask
+            return self.mlp(h) * mask.unsqueeze(-1)
+        rows = torch.nonzero(mask.reshape(-1) > 0).squeeze(1)
+        real = self.mlp(h.reshape(-1, h.shape[-1]).index_select(0, rows))
+        out = real.new_zeros(h.shape[0] * h.shape[1], real.shape[-1]).index_copy(0, rows, real)
+        return out.view(h.shape[0], h.shape[1], -1)

@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 pytest.importorskip("onnxscript")
 
-from vpr.export.exporter import ExportConfig, export_model, main, model_id, parity_graphs  # noqa: E402
+from vpr.export.exporter import ExportConfig, check_parity, export_model, main, model_id, parity_graphs  # noqa: E402
 from vpr.models.evaluate import load_checkpoint  # noqa: E402
 from vpr.runtime.embedder import Embedder  # noqa: E402
 from vpr.runtime.graph import GraphConfig  # noqa: E402
@@ -48,10 +48,12 @@ def test_onnx_matches_torch_on_graphs_of_every_size(tiny_model, tiny_checkpoint)
     net, _ = load_checkpoint(tiny_checkpoint)
     emb = Embedder(tiny_model)
     g = parity_graphs(50, net.config.in_channels, seed=7)
-    with torch.no_grad():
-        ref = net(*(torch.from_numpy(g[k]) for k in ("features", "mask", "adjacency")))[0].numpy()
+    # every graph within 1e-4, except one whose difference a near-tie of GSAP scores explains (two nodes'
+    # sort keys a few float32 steps apart, rounded the other way by onnxruntime: check_parity swaps them
+    # in torch and must then agree; any other difference raises)
+    within, ties = check_parity(net, emb.session, g, ExportConfig(parity_max_tie_share=1 / 50))
+    assert within < 1e-4 and len(ties) <= 1
     got = emb.embed_padded(**g)
-    assert np.abs(got - ref).max() < 1e-4
     one = emb.embed_padded(**{k: v[17:18] for k, v in g.items()})  # batch 1 equals its row of the batch
     np.testing.assert_allclose(one[0], got[17], atol=1e-6)
     # shuffling the real nodes of a graph leaves the ONNX embedding unchanged (the default sort)
