@@ -3,11 +3,13 @@ the searched pairs, the chosen pair of a row and the runs that are its seeds, an
 
 A run is the dict ``bench/table4.py`` writes per training run: ``name`` (the row), ``seed``, ``setting``,
 ``lr``, ``hidden``, ``budget`` (its epoch limit), ``converged`` (stopped by early stopping before the
-budget), ``val_accuracy`` (the best epoch's), ``accuracy`` (test) and more.
+budget), ``val_accuracy`` (the best epoch's), ``val_graphs`` (the validation set's size), ``accuracy``
+(test) and more.
 """
 
 from __future__ import annotations
 
+import math
 import statistics
 
 from vpr.models.train import TABLE2
@@ -43,13 +45,24 @@ def same_run(a: dict, b: dict) -> bool:
 
 
 def best_pair(results: list[dict], row: str, budget: int) -> tuple[float, int]:
-    """The (lr, hidden) of the row's searched seed-0 runs (of ``budget`` epochs) with the best validation
-    accuracy; ties go to the pair listed first in ``SEARCH`` (the runs finish in any order)."""
+    """The (lr, hidden) chosen from the row's searched seed-0 runs (of ``budget`` epochs) by the
+    one-standard-error rule: among the pairs whose best validation accuracy is within one standard error
+    of the best pair's, the smallest hidden size, then the best accuracy; ties go to the pair listed first
+    in ``SEARCH`` (the runs finish in any order).
+
+    The standard error is the binomial one of the best accuracy ``p`` on the run's ``val_graphs``
+    validation graphs, ``sqrt(p (1 - p) / n)``: pairs closer than that are not told apart by the validation
+    set, and a larger network costs 2-4x the training time for every seed (``bench/table4_airsim.md``).
+    """
     runs = [x for x in results if x["name"] == row and x["seed"] == 0 and x["setting"] == "mixed"]
     runs = [x for x in runs if x["budget"] == budget]
     if not runs:
         raise ValueError(f"no searched seed-0 run of {row!r} with a budget of {budget} epochs")
-    top = max(runs, key=lambda x: (x["val_accuracy"], -SEARCH.index((x["lr"], x["hidden"]))))
+    best = max(runs, key=lambda x: x["val_accuracy"])
+    p = best["val_accuracy"]
+    se = math.sqrt(p * (1.0 - p) / best["val_graphs"])
+    near = [x for x in runs if x["val_accuracy"] >= p - se]
+    top = min(near, key=lambda x: (x["hidden"], -x["val_accuracy"], SEARCH.index((x["lr"], x["hidden"]))))
     return top["lr"], top["hidden"]
 
 

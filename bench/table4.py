@@ -21,18 +21,20 @@ Columns: test accuracy mean +- std over the seeds; Recall@1 of test queries agai
 the largest GSAP node score s_i on the test graphs (seed 0); open-set Recall@1 (20% of the places
 held out of training, their other drives searched against their reference drive; one run, seed 0)
 with the compact 256-d embedding and with the paper's full descriptor x_gd. Two runs go at a time, one
-thread each. A run already in ``OUT-runs/`` with the same configuration is read, not trained again.
+thread each. A run already in ``OUT-runs/`` (``--runs``) with the same configuration is read, not trained
+again.
 Writes ``OUT.md`` and ``OUT.json`` after every run.
 
 The paper's own protocol (its section 5.1, AirSim: forward car camera and downward UAV camera, one
 condition, the mixed set cut 6:2:2, 10 seeds) with ``--search``: every row first trains seed 0 with
-each learning rate and hidden size of Table 2's ranges and keeps the pair with the best validation
-accuracy, then trains its seeds with that pair; runs go on until early stopping (``--patience``
-epochs without a better validation accuracy; a run that reaches ``--epochs`` first is counted as not
-converged). ``--search-epochs N`` gives the searched runs a smaller budget of at most N epochs (same
-patience); the learning rate is constant, so such a run is the first N epochs of the full run of its pair
-and seed, and one that stopped early is that run, counted as the row's seed 0. The table then has the
-chosen pair, the converged runs and the paper's figure per row, and
+each learning rate and hidden size of Table 2's ranges and keeps a pair by the one-standard-error rule
+(the smallest hidden size among the pairs within one binomial standard error of the best validation
+accuracy, ``vpr.baselines.table4.best_pair``), then trains its seeds with that pair; runs go on until
+early stopping (``--patience`` epochs without a better validation accuracy; a run that reaches
+``--epochs`` first is counted as not converged). ``--search-epochs N`` gives the searched runs a smaller
+budget of at most N epochs (same patience); the learning rate is constant, so such a run is the first N
+epochs of the full run of its pair and seed, and one that stopped early is that run, counted as the
+row's seed 0. The table then has the chosen pair, the converged runs and the paper's figure per row, and
 ``OUT-figure8.png`` draws the training accuracy per epoch of every pooling (seed 0), as the paper's
 Figure 8:
 
@@ -111,6 +113,7 @@ def _run(job: tuple[str, dict, int, str, str, int, int, str, bool]) -> dict:
         "lr": cfg.lr,
         "hidden": cfg.hidden,
         "val_accuracy": max(h["val_accuracy"] for h in history),
+        "val_graphs": m["sizes"]["val"],
         "converged": m["epochs_run"] < epochs,
         "budget": epochs,
         "train_accuracy": [h.get("train_accuracy") for h in history],
@@ -150,12 +153,15 @@ def main() -> None:
     ap.add_argument("--search-epochs", type=int, help="at most this many epochs per searched run (default: --epochs)")
     ap.add_argument("--workers", type=int, default=2, help="runs at a time")
     ap.add_argument("--out", type=Path, default=Path("bench/table4"), help="prefix of the .md/.json results")
+    ap.add_argument(
+        "--runs", type=Path, help="folder of the runs' checkpoints, read again on the next call (default: OUT-runs)"
+    )
     args = ap.parse_args()
     rows = comma_values([args.rows]) or []
     bad = [r for r in rows if r not in ROWS]
     if bad:
         ap.error(f"unknown rows {bad}; valid: {', '.join(ROWS)}")
-    runs_dir = args.out.parent / (args.out.name + "-runs")
+    runs_dir = args.runs or args.out.parent / (args.out.name + "-runs")
 
     args.search_epochs = args.search_epochs or args.epochs
     if not 1 <= args.search_epochs <= args.epochs:
@@ -241,7 +247,8 @@ def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace
     budget = f" (searched runs: at most {args.search_epochs} epochs)" if args.search_epochs < args.epochs else ""
     lines = [
         f"Table 4 on the paper's protocol ({args.graphs.name}, mixed set 6:2:2): lr and hidden size chosen on "
-        f"validation from Table 2's ranges (seed 0){budget}, then up to {args.seeds} seeds; at most {args.epochs} "
+        f"validation from Table 2's ranges (seed 0; the smallest hidden size within one standard error of the best "
+        f"validation accuracy){budget}, then up to {args.seeds} seeds; at most {args.epochs} "
         f"epochs, converged = stopped by early stopping (patience {args.patience}) before that; {status}.",
         "",
         "| row | lr | hidden | seeds | converged | test accuracy % | paper % | Recall@1 % | searched pairs |",

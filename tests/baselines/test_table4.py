@@ -10,7 +10,7 @@ from vpr.baselines.table4 import SEARCH, best_pair, chosen_runs, fmt, full_seed0
 
 def run(seed: int, pair: tuple[float, int], budget: int, val: float = 0.5, converged: bool = True, **kw) -> dict:
     return {"name": "gsap", "seed": seed, "setting": "mixed", "lr": pair[0], "hidden": pair[1], "budget": budget,
-            "val_accuracy": val, "converged": converged, "accuracy": 0.9, **kw}  # fmt: skip
+            "val_accuracy": val, "val_graphs": 2000, "converged": converged, "accuracy": 0.9, **kw}  # fmt: skip
 
 
 def test_the_best_validation_pair_of_the_searched_budget_is_chosen_and_ties_go_to_the_first_listed():
@@ -20,6 +20,18 @@ def test_the_best_validation_pair_of_the_searched_budget_is_chosen_and_ties_go_t
     assert best_pair(results, "gsap", 100) == a
     with pytest.raises(ValueError, match="no searched seed-0 run of 'max'"):
         best_pair(results, "max", 30)
+
+
+def test_a_smaller_network_within_one_standard_error_of_the_best_is_chosen_and_one_beyond_it_is_not():
+    small, big = (1e-3, 128), (1e-4, 512)
+    # 2000 validation graphs at 0.96: one standard error is sqrt(0.96 * 0.04 / 2000) = 0.00438
+    assert best_pair([run(0, big, 20, 0.96), run(0, small, 20, 0.9557)], "gsap", 20) == small
+    assert best_pair([run(0, big, 20, 0.96), run(0, small, 20, 0.9555)], "gsap", 20) == big
+    # among the near pairs of one hidden size, the better accuracy; a lone best stays the best
+    mid_a, mid_b = (1e-4, 256), (5e-3, 256)
+    near = [run(0, big, 20, 0.96), run(0, mid_a, 20, 0.957), run(0, mid_b, 20, 0.958), run(0, small, 20, 0.90)]
+    assert best_pair(near, "gsap", 20) == mid_b
+    assert best_pair([run(0, big, 20, 1.0), run(0, small, 20, 0.9999)], "gsap", 20) == big  # p = 1: no error
 
 
 def test_a_searched_run_that_stopped_early_is_the_rows_seed_0_and_one_cut_by_its_budget_is_not():
