@@ -14,6 +14,16 @@ REPO = Path(__file__).resolve().parents[1]
 SYNTHIA_LABELS = "SYNTHIA-SEQS-05-SPRING/GT/LABELS/Stereo_Left/Omni_F/000000.png"
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Under pytest-xdist (``-n``, pyproject's addopts) each worker is one of the processes that share the
+    cores: one thread each for torch, OpenMP and OpenBLAS, in the worker and the commands it starts (each
+    would start a thread per core, and the workers would oversubscribe the cores). Set before any test
+    module imports torch; a variable the caller set is kept."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(name, "1")
+
+
 #: Python source that makes every import of torch fail; ``without_torch`` runs it before a probe.
 BLOCK_TORCH = """
 import sys
