@@ -68,7 +68,24 @@ def test_onnx_matches_torch_on_graphs_of_every_size(tiny_model, tiny_checkpoint)
     np.testing.assert_allclose(emb.embed_padded(**shuffled)[0], got[n - 1], atol=1e-5)
 
 
-def test_int8_is_smaller_and_close_or_refused(tiny_checkpoint, tiny_model, tmp_path):
+@pytest.fixture
+def reexport(monkeypatch, tiny_checkpoint, tiny_model):
+    """The exporter's torch -> ONNX step (``export_onnx``, half a minute of the dynamo exporter) replaced by a
+    copy of ``tiny_model``, the same checkpoint exported once for the session: for tests of what the exporter
+    does after it (parity, quantisation, refusals). Every check still runs on the copied graph, and a copy
+    of another network would fail the parity check."""
+    import shutil
+
+    from vpr.export import exporter
+
+    def copy(wrapped, path, kmax, in_ch, cfg):
+        assert not cfg.log_probs and wrapped.net.config.kmax == kmax  # tiny_model has no log_probs output
+        shutil.copyfile(tiny_model, path)
+
+    monkeypatch.setattr(exporter, "export_onnx", copy)
+
+
+def test_int8_is_smaller_and_close_or_refused(tiny_checkpoint, tiny_model, tmp_path, reexport):
     report = export_model(tiny_checkpoint, tmp_path / "q.onnx", ExportConfig(int8=True))
     assert report.int8_min_cosine >= 0.99 and report.model_id.endswith("-int8")
     assert report.bytes < tiny_model.stat().st_size
@@ -81,7 +98,7 @@ def test_int8_is_smaller_and_close_or_refused(tiny_checkpoint, tiny_model, tmp_p
     assert not (tmp_path / "r.onnx").exists()
 
 
-def test_failed_parity_writes_nothing(tiny_checkpoint, tmp_path):
+def test_failed_parity_writes_nothing(tiny_checkpoint, tmp_path, reexport):
     with pytest.raises(ValueError, match="parity check failed"):
         export_model(tiny_checkpoint, tmp_path / "m.onnx", ExportConfig(parity_tolerance=-1.0))
     assert list(tmp_path.iterdir()) == []
