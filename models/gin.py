@@ -18,9 +18,10 @@ class DenseGINConv(nn.Module):
     non-zero vector through its biases).
 
     The aggregation is one batched product over the padded form; the MLP, where nearly all the work is,
-    runs on the real rows alone (a batch of graphs of 20 to 80 nodes is mostly padding: 40.7 real nodes
+    runs on the real rows alone (a batch padded to its largest graph is a third padding: 40.7 real nodes
     per graph against 66 rows in `airsim` training batches). The exported graph (ONNX) multiplies every
-    row and masks after, the same numbers up to float rounding (``tests/models/test_layers.py``).
+    row and masks after: the same numbers up to float rounding (the export's parity check,
+    ``tests/export/test_exporter.py``).
 
     Args:
         in_channels: node feature size F.
