@@ -12,6 +12,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from vpr.models.padding import on_real_rows
+
 
 class DenseGINConv(nn.Module):
     """GIN on the dense padded form; padded rows are zero in the output (the MLP would map them to a
@@ -48,7 +50,4 @@ class DenseGINConv(nn.Module):
         h = (1.0 + eps) * x + torch.bmm(adj, x)
         if torch.onnx.is_in_onnx_export():  # a fixed graph for the runtime: every row, then the mask
             return self.mlp(h) * mask.unsqueeze(-1)
-        rows = torch.nonzero(mask.reshape(-1) > 0).squeeze(1)
-        real = self.mlp(h.reshape(-1, h.shape[-1]).index_select(0, rows))
-        out = real.new_zeros(h.shape[0] * h.shape[1], real.shape[-1]).index_copy(0, rows, real)
-        return out.view(h.shape[0], h.shape[1], -1)
+        return on_real_rows(h, mask, self.mlp)

@@ -16,6 +16,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from vpr.models.padding import on_real_rows
+
 
 class MaskedBatchNorm(nn.Module):
     """Args:
@@ -36,14 +38,14 @@ class MaskedBatchNorm(nn.Module):
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         m = mask.unsqueeze(-1)
-        if self.training:
-            rows = torch.nonzero(mask.reshape(-1) > 0).squeeze(1)
-            if len(rows) >= 2:  # BatchNorm1d refuses one value per channel too
-                # the real rows through PyTorch's own batch norm (one fused kernel each way, and the
-                # running statistics updated as BatchNorm1d does), then back in their places
-                flat = x.reshape(-1, x.shape[-1])
-                y = F.batch_norm(
-                    flat.index_select(0, rows),
+        if self.training and int((mask > 0).sum()) >= 2:  # BatchNorm1d refuses one value per channel too
+            # the real rows through PyTorch's own batch norm (one fused kernel each way, and the running
+            # statistics updated as BatchNorm1d does), then back in their places
+            return on_real_rows(
+                x,
+                mask,
+                lambda rows: F.batch_norm(
+                    rows,
                     self.running_mean,
                     self.running_var,
                     self.weight,
@@ -51,8 +53,8 @@ class MaskedBatchNorm(nn.Module):
                     training=True,
                     momentum=self.momentum,
                     eps=self.eps,
-                )
-                return torch.zeros_like(flat).index_copy(0, rows, y).view_as(x)
+                ),
+            )
         # the running statistics as one scale and one shift, which the ONNX exporter folds to constants
         scale = self.weight / torch.sqrt(self.running_var + self.eps)
         return (x * scale + (self.bias - self.running_mean * scale)) * m

@@ -69,7 +69,7 @@ def test_onnx_matches_torch_on_graphs_of_every_size(tiny_model, tiny_checkpoint)
 
 
 @pytest.fixture
-def reexport(monkeypatch, tiny_checkpoint, tiny_model):
+def reexport(monkeypatch, tiny_model):
     """The exporter's torch -> ONNX step (``export_onnx``, half a minute of the dynamo exporter) replaced by a
     copy of ``tiny_model``, the same checkpoint exported once for the session: for tests of what the exporter
     does after it (parity, quantisation, refusals). Every check still runs on the copied graph, and a copy
