@@ -16,6 +16,7 @@ import json
 import math
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,6 +32,7 @@ from vpr.models.data import SETTINGS, GraphSplit, PaddedSet, SplitConfig
 from vpr.models.gsap import ORDERS, SCORES
 from vpr.models.net import GraphVPRNet, ModelConfig
 from vpr.models.pooling import POOLINGS
+from vpr.models.swa import average_states, recompute_batchnorm
 from vpr.models.turn import TurnColumns, turn_graphs
 from vpr.runtime import code_version
 from vpr.runtime.classes import class_table_json
@@ -105,6 +107,15 @@ class TrainConfig:
     turn_fov_deg: float = field(
         default=90.0, metadata=option(help="horizontal field of view of the training camera (vpr-sim: 90)")
     )
+    #: the mean of the weights at the end of the last this many epochs run (models/swa.py), in place of
+    #: the best epoch's; BatchNorm statistics recomputed on the training batches
+    swa_epochs: int = field(
+        default=0,
+        metadata=option(
+            help="stochastic weight averaging: keep the mean of the weights of the last this many epochs run "
+            "instead of the best epoch's (0: the best epoch's)"
+        ),
+    )
     #: a checkpoint to start from (its weights; the metric loss's proxies start at its class means)
     init: str = field(
         default="",
@@ -125,6 +136,7 @@ class TrainConfig:
 _LIMITS: dict[str, tuple[Callable[[float], bool], str]] = {
     "epochs": (lambda v: v >= 1, "a number of passes (at least 1)"),
     "bucket": (lambda v: v >= 1, "a number of batches (at least 1)"),
+    "swa_epochs": (lambda v: v >= 0, "a number of epochs (0: off)"),
     "node_drop": (lambda v: 0.0 <= v < 1.0, "a probability below 1"),
     "scale_jitter": (lambda v: v >= 0.0, "a deviation (>= 0)"),
     "turn_deg": (lambda v: 0.0 <= v < 90.0, "an angle from 0 to below 90 degrees"),
@@ -270,13 +282,16 @@ def train(
     t0 = time.perf_counter()
     history, best_epoch = fit(net, sets, cfg, data.names, progress)
     metrics = evaluate(net, sets, data)
+    epochs = [h for h in history if "epoch" in h]
     metrics |= {
         "best_epoch": best_epoch,
-        "epochs_run": len(history),
+        "epochs_run": len(epochs),
         "seconds": time.perf_counter() - t0,
         "chance": 1.0 / mcfg.num_classes,
         "sizes": {k: len(v) for k, v in sets.items()},
     }
+    if len(epochs) < len(history):  # the weights are the mean of the last epochs'
+        metrics |= {"swa_epochs": history[-1]["swa_epochs"], "swa_val_accuracy": history[-1]["val_accuracy"]}
     out.mkdir(parents=True, exist_ok=True)
     ckpt = {
         "format": CHECKPOINT_FORMAT,
@@ -295,7 +310,7 @@ def train(
     }
     path = save_checkpoint(ckpt, out / "checkpoint.pt")
     (out / "metrics.json").write_text(json.dumps({"metrics": metrics, "history": history}, indent=2) + "\n")
-    _plot_curves(history, out / "curves.png")
+    _plot_curves(epochs, out / "curves.png")
     return path
 
 
@@ -331,8 +346,10 @@ def fit(
     net: GraphVPRNet, sets: dict[str, PaddedSet], cfg: TrainConfig, names: list[str], progress: bool = True
 ) -> tuple[list[dict[str, float]], int]:
     """Train ``net`` on ``sets["train"]`` (feature columns ``names``) until validation accuracy has not
-    improved for ``cfg.patience`` epochs, and leave it with the weights of its best epoch. Returns the
-    history (loss, training and validation accuracy per epoch) and the best epoch."""
+    improved for ``cfg.patience`` epochs, and leave it with the weights of its best epoch, or with
+    ``cfg.swa_epochs`` the mean of the last epochs' (``models/swa.py``). Returns the history (loss,
+    training and validation accuracy per epoch; with averaging a last entry ``{"swa_epochs": n,
+    "val_accuracy": ...}`` for the averaged weights) and the best epoch."""
     rng = np.random.default_rng(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     metric = [i for i, n in enumerate(names) if n in METRIC_COLUMNS]
@@ -343,6 +360,7 @@ def fit(
     opt = torch.optim.Adam([*net.parameters(), proxies], lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     history: list[dict[str, float]] = []
     best, best_state, best_epoch = -1.0, None, 0
+    recent: deque[dict[str, torch.Tensor]] = deque(maxlen=max(cfg.swa_epochs, 1))
     bar = tqdm(range(cfg.epochs), desc="training", unit="epoch", disable=not progress)
     for epoch in bar:
         net.train()
@@ -361,8 +379,7 @@ def fit(
             total += float(loss.detach()) * len(y)
             count += len(y)
             correct += int((logp.detach().argmax(1) == y).sum())
-        _, val_logp = predict(net, sets["val"])
-        val_acc = float((val_logp.argmax(1) == sets["val"].target).mean())
+        val_acc = _accuracy(net, sets["val"])
         history.append(
             {
                 "epoch": epoch,
@@ -372,15 +389,31 @@ def fit(
             }
         )
         bar.set_postfix(loss=f"{total / max(count, 1):.3f}", val=f"{val_acc:.3f}")
+        if cfg.swa_epochs:
+            recent.append({k: v.detach().clone() for k, v in net.state_dict().items()})
         if val_acc > best:
             best, best_epoch = val_acc, epoch
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
         elif epoch - best_epoch >= cfg.patience:
             break
     bar.close()
+    if cfg.swa_epochs:
+        net.load_state_dict(average_states(list(recent)))
+        # the statistics of the batches as training saw them (augmented), as a run's own running ones are
+        train_batches = batches(sets["train"], cfg.batch_size, rng, cfg.bucket)
+        recompute_batchnorm(net, (augment(x, m, a, cfg, metric, gen, turn) for x, m, a, _ in train_batches))
+        val_acc = _accuracy(net, sets["val"])
+        history.append({"swa_epochs": len(recent), "val_accuracy": val_acc})
+        return history, best_epoch
     assert best_state is not None
     net.load_state_dict(best_state)
     return history, best_epoch
+
+
+def _accuracy(net: GraphVPRNet, data: PaddedSet) -> float:
+    """Place-class accuracy of ``net`` on a set, in eval mode."""
+    _, logp = predict(net, data)
+    return float((logp.argmax(1) == data.target).mean())
 
 
 def evaluate(net: GraphVPRNet, sets: dict[str, PaddedSet], data: GraphSplit) -> dict[str, float]:
