@@ -16,9 +16,9 @@ interrupted run resumes; ``--force`` redoes everything):
 3. ``build_training_graphs``: one graph file per training world, of a fine-tuned segmenter's labels
    (``graph_labels``: the first fine-tune's by default), so that the model learns on the kind of labels
    it will see at run time.
-4. ``train_default_model``: the graph model on all of them (places kept apart per world), optionally
-   (``finetune``) fine-tuned from its weights at a lower learning rate (``vpr-train --init``), exported
-   with the real-graph parity check and the match-score calibration.
+4. ``train_default_model``: the graph model on all of them (places kept apart per world), then
+   (``finetune``) trained on from its weights (``vpr-train --init``) for epochs whose weights are averaged
+   (``--swa-epochs``), exported with the real-graph parity check and the match-score calibration.
 5. ``calibrate_default``: the verified-match confidence (``vpr-calibrate``) on the calibration world.
 6. ``build_demo_db``: the demo database of the ``tiny`` world's ``day``/``forward`` frames, RGB-D only.
 7. With ``ensemble_labels`` (``--ensemble-labels``), ``train_ensemble``: more graph models on graphs of
@@ -65,8 +65,11 @@ def _training_worlds() -> tuple[SimConfig, ...]:
 
 #: the graph model's training (``Recipe.train``)
 TRAIN = TrainConfig(epochs=30, patience=6, node_drop=0.1, scale_jitter=0.05, turn_deg=30.0)
+#: the shipped model's fine-tune (``Recipe.finetune``): 10 more epochs of ``TRAIN`` (its learning rate, loss and
+#: augmentation) and the mean of their weights (stochastic weight averaging, ``vpr-train --swa-epochs``)
+FINETUNE = replace(TRAIN, epochs=10, patience=10, swa_epochs=10)
 #: the fine-tune tried as ``Recipe.finetune`` on 2026-12-16 (``replace(Recipe(), finetune=FINETUNE_TRIAL)``):
-#: ``TRAIN``'s loss and augmentation, 10 epochs at lr 3e-4
+#: ``TRAIN``'s loss and augmentation, 10 epochs at lr 3e-4, the best epoch's weights; not shipped
 FINETUNE_TRIAL = replace(TRAIN, epochs=10, lr=3e-4)
 
 
@@ -104,9 +107,9 @@ class Recipe:
     features: str = "full"
     train: TrainConfig = field(default_factory=lambda: TRAIN)
     #: ``train``'s model fine-tuned from its weights with this (its ``init`` is set by the recipe) is shipped
-    #: instead; None (the default, which made the shipped model) ships ``train``'s. A 10-epoch fine-tune at
-    #: lr 3e-4 (``FINETUNE_TRIAL``) was tried on 2026-12-16 and not shipped (``docs/default-model.md``).
-    finetune: TrainConfig | None = None
+    #: instead; None ships ``train``'s. The default (``FINETUNE``, weight averaging) made the shipped model;
+    #: a 10-epoch fine-tune at lr 3e-4 (``FINETUNE_TRIAL``) was tried and not shipped (``docs/default-model.md``).
+    finetune: TrainConfig | None = field(default_factory=lambda: FINETUNE)
     workers: int | None = None  # processes for rendering and graphs (default: one per core)
 
     def __post_init__(self) -> None:

@@ -40,7 +40,9 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
             (SegTrainConfig(input="rgbd", epochs=1, batch_size=4, val_frames=8, lr=5e-5, threads=1), 2),
         ),
         train=TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=2, patience=2, node_drop=0.1),
-        finetune=TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=1, patience=1, lr=3e-4),
+        finetune=TrainConfig(
+            kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=2, patience=2, lr=3e-4, swa_epochs=2
+        ),
         ensemble_labels=(2,),
         workers=1,
     )
@@ -81,7 +83,7 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
     # with Recipe.finetune set, the shipped model is the first one fine-tuned from its weights
     tuned = read_checkpoint(tmp_path / "work" / "model-finetune" / "checkpoint.pt")
     assert tuned["train_config"]["init"] == str(tmp_path / "work" / "model" / "checkpoint.pt")
-    assert tuned["train_config"]["lr"] == 3e-4
+    assert tuned["train_config"]["lr"] == 3e-4 and tuned["metrics"]["swa_epochs"] == 2  # its two epochs averaged
     # the ensemble: the model before its fine-tune and one trained on graphs of the shipped segmenter's labels
     ens = Embedder(files["ensemble.onnx"])
     assert ens.info.embedding_dim == 64 and ens.info.raw.get("verification")
@@ -97,6 +99,7 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
 
 def test_the_recipe_names_the_segmenters_it_can_label_graphs_with():
     assert Recipe().graph_labels == 1 and len(Recipe().seg_finetunes) == 2
+    assert Recipe().finetune is not None and Recipe().finetune.swa_epochs == Recipe().finetune.epochs == 10
     Recipe(graph_labels=-1)
     with pytest.raises(ValueError, match=r"graph_labels must be -1 .* or 0\.\.2"):
         Recipe(graph_labels=3)
