@@ -290,7 +290,7 @@ def train(
         "chance": 1.0 / mcfg.num_classes,
         "sizes": {k: len(v) for k, v in sets.items()},
     }
-    if len(epochs) < len(history):  # the weights are the mean of the last epochs'
+    if cfg.swa_epochs:  # the weights are the mean of the last epochs' (fit's last history entry)
         metrics |= {"swa_epochs": history[-1]["swa_epochs"], "swa_val_accuracy": history[-1]["val_accuracy"]}
     out.mkdir(parents=True, exist_ok=True)
     ckpt = {
