@@ -49,8 +49,9 @@ class SegTrainConfig:
     choice; during training every ``eval_every`` epochs on at most ``val_frames`` validation frames
     (spread evenly over each condition), at the end on all of them with the best weights. ``patience``
     > 0 stops after that many evaluations without a better mIoU. ``threads`` is torch's thread count.
-    ``init``, for fine-tuning: start from this vpr-train-seg checkpoint's weights and keep its input
-    normalisation; its architecture and input must be this config's.
+    ``init``, for fine-tuning: start from this vpr-train-seg checkpoint's weights (or an exported
+    segmenter's, ``vpr.models.seg_unfold``) and keep its input normalisation; its architecture and input
+    must be this config's.
     """
 
     preset: str = field(
@@ -78,8 +79,8 @@ class SegTrainConfig:
         default=None,
         metadata=option(
             type=_path_text,
-            help="fine-tune: start from this vpr-train-seg checkpoint (same --preset and --input; keeps its "
-            "normalisation)",
+            help="fine-tune: start from this vpr-train-seg checkpoint or vpr-export-ed segmenter (.onnx, the "
+            "shipped one for instance; same --preset and --input; keeps its normalisation)",
         ),
     )
     val_sequences: tuple[str, ...] = field(

@@ -20,7 +20,9 @@ their own:
 - ``seg_metrics``: ``confusion``, ``iou_from_confusion``, ``summarise_confusions`` and
   ``evaluate_segmenter``, the metrics, numpy only; ``evaluate_segmenter`` scores any
   ``(rgb, depth) -> labels`` function, for instance the exported ONNX model through the runtime;
-- ``seg_checkpoint``: ``load_segmenter`` and the checkpoint's format.
+- ``seg_checkpoint``: ``load_segmenter`` and the checkpoint's format;
+- ``seg_unfold``: ``unfold_segmenter``, an exported segmenter (``.onnx``, the shipped one for instance)
+  made trainable again, so that ``--init`` can fine-tune it without its checkpoint.
 
 ``void`` (class 0) is left out of the loss and of the metrics by default (``SegTrainConfig.ignore_void``):
 it marks unlabelled pixels (SYNTHIA's void and reserved ids, AirSim's misc); our simulator labels every
@@ -51,6 +53,7 @@ from vpr.models.seg_config import SegTrainConfig
 from vpr.models.seg_data import FrameArrays, Split, class_weights, load_frames, require_labels, spread, validation_split
 from vpr.models.seg_input import MAX_DEPTH, RGB_SCALE, input_statistics, network_input
 from vpr.models.seg_metrics import confusion, mean_iou, score_predictions
+from vpr.models.seg_unfold import unfold_segmenter
 from vpr.models.segnet import STRIDE, SegNet, count_macs, count_parameters
 from vpr.runtime.classes import CLASS_IDS, CLASS_NAMES, NUM_CLASSES, colorize
 from vpr.runtime.readers import Dataset, open_frames
@@ -61,11 +64,21 @@ PROG = "vpr-train-seg"
 IGNORE_INDEX = 255
 
 
-def _initial_weights(cfg: SegTrainConfig) -> dict[str, Any] | None:
-    """The checkpoint ``cfg.init`` names (None without one), checked against the config's network."""
+#: Training frames the BatchNorm statistics of an exported segmenter are taken on (``unfold_segmenter``).
+UNFOLD_FRAMES = 64
+
+
+def _initial_weights(cfg: SegTrainConfig, data: FrameArrays, split: Split) -> dict[str, Any] | None:
+    """The checkpoint ``cfg.init`` names (None without one), checked against the config's network: a
+    vpr-train-seg checkpoint, or an exported segmenter (``.onnx``) made trainable by ``unfold_segmenter``
+    on some of the training frames."""
     if cfg.init is None:
         return None
-    net, ckpt = load_segmenter(cfg.init)
+    if Path(cfg.init).suffix.lower() == ".onnx":
+        shown = spread(split.train, data.condition, UNFOLD_FRAMES)
+        net, ckpt = unfold_segmenter(cfg.init, [(data.rgb[i], data.depth(i)) for i in shown])
+    else:
+        net, ckpt = load_segmenter(cfg.init)
     if net.config.to_dict() != cfg.model_config().to_dict() or ckpt["input"]["channels"] != list(cfg.channels):
         raise ValueError(
             f"{cfg.init} is a {ckpt['train_config'].get('preset')!r} segmenter on {ckpt['input']['channels']} "
@@ -187,7 +200,7 @@ def train_segmenter(
     w, h = data.size
     _check_size(w, h, cfg, ds.root)
     ignore = (CLASS_IDS["void"],) if cfg.ignore_void else ()
-    start = _initial_weights(cfg)
+    start = _initial_weights(cfg, data, split)
     norm = _input_record(data, split, cfg, start)
     weights = (
         class_weights(data.labels, NUM_CLASSES, ignore, idx=split.train)
