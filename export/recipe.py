@@ -88,11 +88,14 @@ class Recipe:
     seg_every: int = 5  # the segmenter holds its training frames in memory: every 5th frame only
     seg: SegTrainConfig = field(default_factory=lambda: SegTrainConfig(input="rgbd", epochs=5, threads=1))
     #: the shipped segmenter: ``seg``'s fine-tuned by each ``(config, every)`` in turn, each from the one
-    #: before, on every ``every``-th frame (empty: ``seg``'s)
+    #: before, on every ``every``-th frame (empty: ``seg``'s). The third (2026-12-17) was run from the second's
+    #: exported file (``vpr-train-seg --init segmenter.onnx``: its checkpoint was gone), which computes the
+    #: network the checkpoint held; the recipe chains the checkpoints.
     seg_finetunes: tuple[tuple[SegTrainConfig, int], ...] = field(
         default_factory=lambda: (
             (SegTrainConfig(input="rgbd", epochs=3, lr=5e-4, threads=1), 4),
             (SegTrainConfig(input="rgbd", epochs=4, lr=5e-4, threads=2), 2),
+            (SegTrainConfig(input="rgbd", epochs=3, lr=5e-4, threads=2), 2),
         )
     )
     #: which segmenter of the chain labels the graph model's training graphs: 0 ``seg``'s, i the i-th

@@ -99,11 +99,11 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
 
 
 def test_the_recipe_names_the_segmenters_it_can_label_graphs_with():
-    assert Recipe().graph_labels == 1 and len(Recipe().seg_finetunes) == 2
+    assert Recipe().graph_labels == 1 and len(Recipe().seg_finetunes) == 3
     assert Recipe().finetune is not None and Recipe().finetune.swa_epochs == Recipe().finetune.epochs == 10
     Recipe(graph_labels=-1)
-    with pytest.raises(ValueError, match=r"graph_labels must be -1 .* or 0\.\.2"):
-        Recipe(graph_labels=3)
+    with pytest.raises(ValueError, match=r"graph_labels must be -1 .* or 0\.\.3"):
+        Recipe(graph_labels=4)
     Recipe(ensemble_labels=(2,))
     with pytest.raises(ValueError, match="ensemble_labels must name segmenters other than"):
         Recipe(ensemble_labels=(1,))  # the shipped model's own graphs
