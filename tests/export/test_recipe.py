@@ -108,4 +108,4 @@ def test_the_recipe_names_the_segmenters_it_can_label_graphs_with():
     with pytest.raises(ValueError, match="ensemble_labels must name segmenters other than"):
         Recipe(ensemble_labels=(1,))  # the shipped model's own graphs
     with pytest.raises(ValueError, match="ensemble_labels must name segmenters other than"):
-        Recipe(ensemble_labels=(2, -1))  # -1 is 2 here
+        Recipe(ensemble_labels=(3, -1))  # -1 is 3 here
