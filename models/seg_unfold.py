@@ -77,10 +77,14 @@ def _conv_bn_pairs(net: nn.Module) -> list[tuple[str, nn.Conv2d, nn.BatchNorm2d 
     return pairs
 
 
+def _bias_key(name: str, bn: nn.BatchNorm2d | None) -> str:
+    """The file's name of convolution ``name``'s bias: its own, or the one folded from ``bn``."""
+    return f"{name}.bias" if bn is None else f"{name}.weight_bias"
+
+
 def _matches(net: SegNet, inits: Mapping[str, np.ndarray]) -> bool:
     for name, conv, bn in _conv_bn_pairs(net):
-        bias = f"{name}.bias" if bn is None else f"{name}.weight_bias"
-        w, b = inits.get(f"{name}.weight"), inits.get(bias)
+        w, b = inits.get(f"{name}.weight"), inits.get(_bias_key(name, bn))
         if w is None or b is None or tuple(w.shape) != tuple(conv.weight.shape) or b.shape != (conv.out_channels,):
             return False
     return True
@@ -91,11 +95,12 @@ def _load_folded(net: SegNet, inits: Mapping[str, np.ndarray]) -> None:
     with torch.no_grad():
         for name, conv, bn in _conv_bn_pairs(net):
             conv.weight.copy_(torch.tensor(inits[f"{name}.weight"]))
+            bias = torch.tensor(inits[_bias_key(name, bn)])
             if bn is None:
-                conv.bias.copy_(torch.tensor(inits[f"{name}.bias"]))
+                conv.bias.copy_(bias)
                 continue
             bn.weight.fill_(1.0)
-            bn.bias.copy_(torch.tensor(inits[f"{name}.weight_bias"]))
+            bn.bias.copy_(bias)
             bn.running_mean.zero_()
             bn.running_var.fill_(1.0 - bn.eps)  # 1 / sqrt(var + eps) = 1
 
@@ -103,14 +108,12 @@ def _load_folded(net: SegNet, inits: Mapping[str, np.ndarray]) -> None:
 @torch.no_grad()
 def _input_statistics(net: SegNet, frames: torch.Tensor, batch: int) -> dict[nn.BatchNorm2d, tuple[Any, Any]]:
     """Per BatchNorm, the mean and (biased) variance of its input over ``frames``' pixels, in eval mode."""
-    sums: dict[nn.BatchNorm2d, list[torch.Tensor]] = {}
+    sums: dict[nn.Module, tuple[Any, Any, int]] = {}  # per channel: sum, sum of squares; pixels
 
     def hook(module: nn.Module, args: tuple[torch.Tensor, ...]) -> None:
         x = args[0].double()
-        acc = sums.setdefault(module, [torch.zeros(x.shape[1], dtype=torch.float64)] * 2 + [0])
-        acc[0] = acc[0] + x.sum((0, 2, 3))
-        acc[1] = acc[1] + (x * x).sum((0, 2, 3))
-        acc[2] += x.shape[0] * x.shape[2] * x.shape[3]
+        total, squares, count = sums.get(module, (0.0, 0.0, 0))
+        sums[module] = (total + x.sum((0, 2, 3)), squares + (x * x).sum((0, 2, 3)), count + x.numel() // x.shape[1])
 
     handles = [m.register_forward_pre_hook(hook) for m in net.modules() if isinstance(m, nn.BatchNorm2d)]
     try:
@@ -131,8 +134,7 @@ def _parity(net: SegNet, seg: Segmenter, frames: torch.Tensor) -> float:
     """Largest |torch - onnxruntime| logit difference over ``frames`` relative to the largest |logit|."""
     with torch.no_grad():
         ours = net.eval()(frames).numpy()
-    name = seg.session.get_inputs()[0].name
-    theirs = np.concatenate([seg.session.run(None, {name: f[None]})[0] for f in frames.numpy()])
+    theirs = seg.session.run(None, {seg.info.input.name: frames.numpy()})[0]  # vpr-export: a dynamic batch
     return float(np.abs(ours - theirs).max() / max(float(np.abs(theirs).max()), 1.0))
 
 
