@@ -100,7 +100,8 @@ class Recipe:
     )
     #: which segmenter of the chain labels the graph model's training graphs: 0 ``seg``'s, i the i-th
     #: fine-tune's, -1 the shipped one's. The shipped model was trained on the first fine-tune's graphs;
-    #: one trained on the second's measured no better on unseen worlds (``docs/default-model.md``).
+    #: ones trained on the second's and on the shipped one's measured no better on worlds they never saw
+    #: (``docs/default-model.md``).
     graph_labels: int = 1
     #: more graph models, each trained as the shipped one on graphs of the chain's segmenter at that index
     #: (as ``graph_labels``), exported with it as one ensemble (``vpr-export --ensemble``) and calibrated:
