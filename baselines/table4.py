@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import statistics
+from dataclasses import asdict
 
 from vpr.models.train import TABLE2
 
@@ -37,6 +38,16 @@ def fmt(values: list[float]) -> str:
     if len(values) == 1:
         return f"{100 * values[0]:.1f}"
     return f"{100 * statistics.mean(values):.1f} +- {100 * statistics.stdev(values):.1f}"
+
+
+def same_config(saved: dict | None, cfg: object) -> bool:
+    """Whether a run's saved config (``asdict`` of a dataclass, as a checkpoint keeps it) is ``cfg``. Fields
+    the dataclass gained after the run was saved count as their defaults: a new training option is off by
+    default, so the run was made without it (a finished run is not trained again because
+    ``TrainConfig`` grew a field). A field the dataclass no longer has makes it another run."""
+    if saved is None:
+        return False
+    return asdict(type(cfg)()) | saved == asdict(cfg)
 
 
 def same_run(a: dict, b: dict) -> bool:

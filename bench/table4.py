@@ -52,11 +52,11 @@ import multiprocessing as mp
 import signal
 import sys
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
 from vpr.baselines.report import plot_per_epoch
-from vpr.baselines.table4 import PAPER, SEARCH, best_pair, chosen_runs, fmt, full_seed0, same_run
+from vpr.baselines.table4 import PAPER, SEARCH, best_pair, chosen_runs, fmt, full_seed0, same_config, same_run
 from vpr.runtime.readers.cli import comma_values
 
 ROWS = {
@@ -75,13 +75,13 @@ ROWS = {
 
 def _reusable(ckpt: Path, cfg: object, split_cfg: object) -> dict | None:
     """The checkpoint of a run already on disk with the same training and split configuration (runs are
-    seeded and reproducible, so it need not be trained again), or None."""
+    seeded and reproducible, so it need not be trained again; ``same_config``), or None."""
     if not ckpt.is_file():
         return None
     import torch
 
     saved = torch.load(ckpt, map_location="cpu", weights_only=False)
-    same = saved.get("train_config") == asdict(cfg) and saved.get("split_config") == asdict(split_cfg)
+    same = same_config(saved.get("train_config"), cfg) and same_config(saved.get("split_config"), split_cfg)
     return saved if same else None
 
 

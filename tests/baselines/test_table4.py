@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from vpr.baselines.table4 import SEARCH, best_pair, chosen_runs, fmt, full_seed0, same_run
+from vpr.baselines.table4 import SEARCH, best_pair, chosen_runs, fmt, full_seed0, same_config, same_run
 
 
 def run(seed: int, pair: tuple[float, int], budget: int, val: float = 0.5, converged: bool = True, **kw) -> dict:
@@ -57,3 +57,21 @@ def test_runs_of_another_budget_are_other_runs_and_cells_read_as_percent():
     assert same_run(run(0, a, 30), run(0, a, 30, val=0.1))
     assert not same_run(run(0, a, 30), run(0, a, 100))
     assert fmt([]) == "-" and fmt([0.9]) == "90.0" and fmt([0.9, 0.8]) == "85.0 +- 7.1"
+
+
+def test_a_run_saved_before_the_config_gained_a_field_is_the_same_run_and_one_of_other_settings_is_not():
+    from dataclasses import asdict, replace
+
+    from vpr.models.data import SplitConfig
+    from vpr.models.train import TrainConfig
+
+    cfg = TrainConfig(seed=3, lr=1e-4, hidden=256, epochs=20)
+    saved = asdict(cfg)
+    older = {k: v for k, v in saved.items() if k != "swa_epochs"}  # saved before swa_epochs existed
+    assert same_config(saved, cfg) and same_config(older, cfg)
+    assert not same_config(older, replace(cfg, swa_epochs=10))  # the new option on: another run
+    assert not same_config(saved, replace(cfg, hidden=128))
+    assert not same_config(saved | {"gone": 1}, cfg)  # a field the config no longer has
+    assert not same_config(None, cfg)
+    assert same_config(asdict(SplitConfig(seed=3)), SplitConfig(seed=3))
+    assert not same_config(asdict(SplitConfig(seed=3)), SplitConfig(seed=4))
