@@ -2,7 +2,7 @@
 ``IndexFlatIP``: what ``bench/placedb.py`` prints and ``bench/runtime.py``'s database table.
 
 ``run`` imports numpy when it is called, not this module: the caller sets numpy's thread variables
-(``THREAD_VARS``) first, before anything imports numpy. faiss is optional (``pip install faiss-cpu``):
+(``vpr.runtime.THREAD_VARIABLES``) first, before anything imports numpy. faiss is optional (``pip install faiss-cpu``):
 without it its columns are left out.
 """
 
@@ -14,13 +14,6 @@ from collections.abc import Callable, Sequence
 from functools import partial
 from typing import Any
 
-THREAD_VARS = (
-    "OPENBLAS_NUM_THREADS",
-    "OMP_NUM_THREADS",
-    "MKL_NUM_THREADS",
-    "VECLIB_MAXIMUM_THREADS",
-    "NUMEXPR_NUM_THREADS",
-)
 BATCH = 64
 
 

@@ -14,14 +14,12 @@ import shlex
 import time
 from pathlib import Path
 
+from vpr.runtime import THREAD_VARIABLES
+
 #: Seeds of the worlds the shipped models and segmenters were trained or calibrated on
 #: (``docs/default-model.md``; ``vpr.baselines.generalisation.training_seeds`` reads them from the recipe):
 #: a benchmark of unseen worlds refuses them.
 TRAINING_SEEDS = frozenset({0, 7, 31, 201, 202, 203, 204})
-
-
-#: Environment variables that set numpy's BLAS threads; ``command_line`` repeats them.
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def command_line(script: str, argv: list[str]) -> str:

@@ -22,7 +22,8 @@ import platform
 import sys
 from collections.abc import Sequence
 
-from vpr.baselines.placedb_timing import BATCH, THREAD_VARS, import_faiss, run, table
+from vpr.baselines.placedb_timing import BATCH, import_faiss, run, table
+from vpr.runtime import THREAD_VARIABLES
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -44,7 +45,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         parser.error(f"--sizes must be positive integers, got {args.sizes!r}")
 
     numpy_was_loaded = "numpy" in sys.modules
-    for var in THREAD_VARS:
+    for var in THREAD_VARIABLES:
         os.environ.setdefault(var, str(args.threads))
     import numpy as np
 

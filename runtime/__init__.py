@@ -23,6 +23,16 @@ from pathlib import Path
 
 _DATA = Path(__file__).resolve().parent / "data"
 
+#: Environment variables that set the threads of numpy's BLAS and OpenMP libraries; read once, when numpy
+#: is first imported, so set them before that (this module imports only the standard library).
+THREAD_VARIABLES = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+)
+
 
 def code_version() -> str:
     """The installed graphvpr version (written into datasets, graph files and checkpoints)."""

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from vpr.runtime import code_version
+from vpr.runtime import THREAD_VARIABLES, code_version
 from vpr.runtime.classes import class_table_json
 from vpr.runtime.files import atomic_path
 from vpr.runtime.readers.sim import COLUMNS, FORMAT_NAME, KNOWN_VERSIONS
@@ -92,15 +92,12 @@ def generate_dataset(
     return out
 
 
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
 @contextmanager
 def _one_thread_per_worker() -> Iterator[None]:
     """Workers are started with their math libraries on one thread each: the processes already use
     every core, and BLAS threads on top of them oversubscribe it."""
-    saved = {k: os.environ.get(k) for k in THREAD_VARS}
-    os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
+    saved = {k: os.environ.get(k) for k in THREAD_VARIABLES}
+    os.environ.update(dict.fromkeys(THREAD_VARIABLES, "1"))
     try:
         yield
     finally:

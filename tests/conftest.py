@@ -20,7 +20,7 @@ def pytest_configure(config: pytest.Config) -> None:
     would start a thread per core, and the workers would oversubscribe the cores). Set before any test
     module imports torch; a variable the caller set is kept."""
     if os.environ.get("PYTEST_XDIST_WORKER"):
-        from vpr.baselines.report import THREAD_VARIABLES  # standard library only: numpy is not loaded yet
+        from vpr.runtime import THREAD_VARIABLES  # standard library only: numpy is not loaded yet
 
         for name in THREAD_VARIABLES:
             os.environ.setdefault(name, "1")
