@@ -65,7 +65,7 @@ from vpr.models.ensemble import EnsembleNet
 from vpr.models.seg_checkpoint import CHECKPOINT_KIND as SEGMENTER_CHECKPOINT
 from vpr.models.train import predict
 from vpr.runtime.embedder import MODEL_FORMAT, MODEL_FORMAT_VERSION, open_session
-from vpr.runtime.graph_dataset import GraphDataset
+from vpr.runtime.graph_dataset import GraphDataset, GraphFiles, graph_files
 from vpr.runtime.metrics import fit_match_calibration, top_k
 
 INPUT_NAMES = ("features", "mask", "adjacency")
@@ -158,9 +158,7 @@ def _run_torch(net: nn.Module, inputs: dict[str, np.ndarray]) -> np.ndarray:
     return net(*t)[0].numpy()
 
 
-def real_graphs(
-    ckpt: dict, graphs: str | Path | list[str | Path], limit: int = 512
-) -> tuple[dict[str, np.ndarray], dict[str, PaddedSet]]:
+def real_graphs(ckpt: dict, graphs: GraphFiles, limit: int = 512) -> tuple[dict[str, np.ndarray], dict[str, PaddedSet]]:
     """Padded test graphs of the checkpoint's split (parity on real data), and the calibration data:
     validation queries against the training part."""
     sets = GraphSplit.of_checkpoint(GraphDataset.load_many(graphs), ckpt).padded_parts()
@@ -225,7 +223,7 @@ def export_model(
     checkpoint: str | Path,
     out: str | Path,
     cfg: ExportConfig | None = None,
-    graphs: str | Path | list[str | Path] | None = None,
+    graphs: GraphFiles | None = None,
     ensemble: Sequence[str | Path] = (),
 ) -> ExportReport:
     """Export ``checkpoint`` (with the checkpoints of ``ensemble``, as one ``EnsembleNet``) to ``out``
@@ -407,7 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="ONNX file to write")
     p.add_argument(
         "--graphs",
-        type=Path,
+        type=graph_files,
         nargs="+",
         help="the graph dataset(s) the checkpoint was trained on, in vpr-train's order: adds a parity check on "
         "real test graphs and calibrates the match score on the validation part",

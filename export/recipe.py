@@ -18,7 +18,8 @@ interrupted run resumes; ``--force`` redoes everything):
    it will see at run time.
 4. ``train_default_model``: the graph model on all of them (places kept apart per world), then
    (``finetune``) trained on from its weights (``vpr-train --init``) for epochs whose weights are averaged
-   (``--swa-epochs``), exported with the real-graph parity check and the match-score calibration.
+   (``--swa-epochs``), with ``finetune_labels`` on each world's graphs of several segmenters' labels joined
+   (``GraphDataset.union``), exported with the real-graph parity check and the match-score calibration.
 5. ``calibrate_default``: the verified-match confidence (``vpr-calibrate``) on the calibration world.
 6. ``build_demo_db``: the demo database of the ``tiny`` world's ``day``/``forward`` frames, RGB-D only.
 7. With ``ensemble_labels`` (``--ensemble-labels``), ``train_ensemble``: more graph models on graphs of
@@ -114,6 +115,10 @@ class Recipe:
     #: instead; None ships ``train``'s. The default (``FINETUNE``, weight averaging) made the shipped model;
     #: a 10-epoch fine-tune at lr 3e-4 (``FINETUNE_TRIAL``) was tried and not shipped (``docs/default-model.md``).
     finetune: TrainConfig | None = field(default_factory=lambda: FINETUNE)
+    #: the fine-tune's training graphs: each world's graphs of these segmenters of the chain (indices as
+    #: ``graph_labels``), joined as one world of several label sources (``GraphDataset.union``: the versions
+    #: of a frame are one place); empty: ``graph_labels``' graphs, as the first training's.
+    finetune_labels: tuple[int, ...] = ()
     workers: int | None = None  # processes for rendering and graphs (default: one per core)
 
     def __post_init__(self) -> None:
@@ -126,6 +131,14 @@ class Recipe:
                     f"{name} must be -1 (the shipped segmenter) or 0..{n} (the first segmenter or one of its "
                     f"fine-tunes), got {index}"
                 )
+        for index in self.finetune_labels:
+            if not -1 <= index <= n:
+                raise ValueError(f"finetune_labels must be -1 or 0..{n}, as graph_labels, got {index}")
+        if self.finetune_labels and self.finetune is None:
+            raise ValueError("finetune_labels choose the fine-tune's graphs: set finetune too")
+        tuned = [i % (n + 1) for i in self.finetune_labels]
+        if len(set(tuned)) != len(tuned):
+            raise ValueError(f"finetune_labels must name each segmenter once, got {self.finetune_labels}")
         used = [i % (n + 1) for i in (self.graph_labels, *self.ensemble_labels)]
         if len(set(used)) != len(used):
             raise ValueError(
@@ -218,11 +231,33 @@ def build_training_graphs(
     ]
 
 
+def labelled_graphs(
+    recipe: Recipe,
+    worlds: list[Path],
+    chain: list[Path],
+    index: int,
+    work: Path,
+    force: bool = False,
+    progress: bool = True,
+) -> list[Path]:
+    """The training worlds' graphs of the labels of ``chain[index]``: ``work/graphs`` for
+    ``graph_labels``' segmenter, ``work/graphs-seg<i>`` for another."""
+    i, own = index % len(chain), recipe.graph_labels % len(chain)
+    folder = "graphs" if i == own else f"graphs-seg{i}"
+    return build_training_graphs(recipe, worlds, chain[i], work, force, progress, folder)
+
+
 def train_default_model(
-    recipe: Recipe, graphs: list[Path], work: Path, force: bool = False, progress: bool = True
+    recipe: Recipe,
+    graphs: list[Path],
+    work: Path,
+    force: bool = False,
+    progress: bool = True,
+    finetune_graphs: list[list[Path]] | None = None,
 ) -> Path:
     """The graph model, trained on every training world (``work/model``), fine-tuned from its weights
-    when ``recipe.finetune`` is set (``work/model-finetune``) and exported: ``work/default.onnx``."""
+    when ``recipe.finetune`` is set (``work/model-finetune``; on ``finetune_graphs`` when given: per world,
+    its graph files of several label sources) and exported: ``work/default.onnx``."""
 
     def make(onnx: Path) -> None:
         files = [str(g) for g in graphs]
@@ -233,6 +268,8 @@ def train_default_model(
         )
         if recipe.finetune is not None:
             cfg = replace(recipe.finetune, features=recipe.features, init=str(ckpt))
+            if finetune_graphs is not None:
+                files = [tuple(str(g) for g in world) for world in finetune_graphs]
             ckpt = _unless_done(
                 work / "model-finetune" / "checkpoint.pt",
                 force,
@@ -260,9 +297,7 @@ def train_ensemble(
     members = []
     for index in recipe.ensemble_labels:
         i = index % len(chain)
-        files = [
-            str(g) for g in build_training_graphs(recipe, worlds, chain[i], work, force, progress, f"graphs-seg{i}")
-        ]
+        files = [str(g) for g in labelled_graphs(recipe, worlds, chain, index, work, force, progress)]
         run = work / f"model-seg{i}"
         members.append(
             _unless_done(run / "checkpoint.pt", force, lambda _, f=files, r=run: train(f, r, cfg, progress=progress))
@@ -320,9 +355,17 @@ def rebuild_defaults(
     )
     chain = [seg, *tuned]
     seg = chain[-1]  # the shipped segmenter: calibration and the demo database use it
-    labeller = chain[recipe.graph_labels]
-    graphs = step("graphs", lambda: build_training_graphs(recipe, worlds["train"], labeller, work, force, progress))
-    model = step("model", lambda: train_default_model(recipe, graphs, work, force, progress))
+    train_worlds = worlds["train"]
+
+    def all_graphs() -> tuple[list[Path], list[list[Path]] | None]:
+        graphs = labelled_graphs(recipe, train_worlds, chain, recipe.graph_labels, work, force, progress)
+        sources = [
+            labelled_graphs(recipe, train_worlds, chain, i, work, force, progress) for i in recipe.finetune_labels
+        ]
+        return graphs, [list(world) for world in zip(*sources, strict=True)] if sources else None
+
+    graphs, finetune_graphs = step("graphs", all_graphs)
+    model = step("model", lambda: train_default_model(recipe, graphs, work, force, progress, finetune_graphs))
     model = step(
         "calibration", lambda: calibrate_default(recipe, model, seg, worlds["calibration"][0], work, force, progress)
     )
@@ -369,9 +412,19 @@ def main(argv: list[str] | None = None) -> int:
         "and export it with the shipped model as an ensemble (work/ensemble-calibrated.onnx; 2 rebuilds "
         "bench/generalisation.md's)",
     )
+    p.add_argument(
+        "--finetune-labels",
+        type=int,
+        nargs="+",
+        default=None,
+        help="fine-tune the model on each world's graphs of these segmenters of the chain joined as one world "
+        "(0 the first, -1 the shipped; default: the recipe's, Recipe.finetune_labels)",
+    )
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     try:
         recipe = replace(Recipe(), workers=args.workers, ensemble_labels=tuple(args.ensemble_labels))
+        if args.finetune_labels is not None:
+            recipe = replace(recipe, finetune_labels=tuple(args.finetune_labels))
         files = rebuild_defaults(recipe, args.work, args.out, args.force)
     except (ValueError, FileNotFoundError) as exc:
         p.error(str(exc))

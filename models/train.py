@@ -37,7 +37,7 @@ from vpr.models.turn import TurnColumns, turn_graphs
 from vpr.runtime import code_version
 from vpr.runtime.classes import class_table_json
 from vpr.runtime.graph import FEATURE_SETS
-from vpr.runtime.graph_dataset import GraphDataset
+from vpr.runtime.graph_dataset import GraphDataset, GraphFiles, graph_files
 from vpr.runtime.metrics import recall_at_k
 from vpr.runtime.readers.cli import comma_values
 
@@ -251,7 +251,7 @@ def predict(
 
 
 def train(
-    graphs: str | Path | list[str | Path],
+    graphs: GraphFiles,
     out: str | Path,
     cfg: TrainConfig,
     split_cfg: SplitConfig | None = None,
@@ -469,9 +469,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "graphs",
-        type=Path,
+        type=graph_files,
         nargs="+",
-        help="graph dataset (.npz) from vpr-graphs; several files train on several worlds, their places kept apart",
+        help="graph dataset (.npz) from vpr-graphs; several files train on several worlds, their places kept apart; "
+        "A.npz+B.npz is one world's graphs from two label sources (for example two segmenters), its places shared",
     )
     p.add_argument("--out", type=Path, required=True, help="run folder to write")
     add_options(p, TrainConfig)

@@ -12,6 +12,7 @@ import json
 import multiprocessing as mp
 import os
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -173,6 +174,32 @@ def write_graphs(
     return out
 
 
+#: graph files as ``GraphDataset.load_many`` takes them: one file, or a list of worlds, each a file or a list
+#: of one world's files from several label sources
+GraphFiles = str | Path | Sequence[str | Path | Sequence[str | Path]]
+
+
+def graph_files(text: str) -> Path | tuple[Path, ...]:
+    """A command line's graph-file argument: a file, or ``A.npz+B.npz``, one world's files from several
+    label sources (``GraphDataset.union``; a file whose name holds ``+`` is that file)."""
+    if "+" not in text or Path(text).exists():
+        return Path(text)
+    return tuple(Path(t) for t in text.split("+"))
+
+
+#: the arrays of a graph file with one row per graph (besides place, frame_index and sequence) and per node
+_PER_GRAPH = ("image_size", "dropped", "camera", "condition", "frame_source")
+_PER_NODE = ("features", "node_labels", "node_uv", "node_xyz", "node_boxes", "node_areas", "node_contour_areas")
+
+
+def _pointers(parts: list[GraphDataset]) -> dict[str, np.ndarray]:
+    """``node_ptr`` and ``edge_ptr`` of the files' graphs one after another."""
+    return {
+        ptr: np.concatenate(([0], np.cumsum(np.concatenate([getattr(gd, n) for gd in parts])))).astype(np.int64)
+        for ptr, n in (("node_ptr", "num_nodes"), ("edge_ptr", "num_edges"))
+    }
+
+
 class GraphDataset:
     """A ``graphvpr-graphs`` file, read back. ``ds[i]`` is the ``SceneGraph`` of graph ``i``."""
 
@@ -193,11 +220,14 @@ class GraphDataset:
         self.world = arrays["world"] if "world" in arrays else np.zeros(len(self.place), np.int64)
 
     @classmethod
-    def load_many(cls, paths: str | Path | list[str | Path] | tuple[str | Path, ...]) -> GraphDataset:
-        """One graph file, or several joined as separate worlds (``concat``)."""
+    def load_many(cls, paths: GraphFiles) -> GraphDataset:
+        """One graph file, or several joined as separate worlds (``concat``); an item that is itself a list
+        of files is one world's graphs from several label sources (``union``)."""
         if isinstance(paths, str | Path):
             return cls.load(paths)
-        return cls.concat([cls.load(p) for p in paths])
+        return cls.concat(
+            [cls.load(p) if isinstance(p, str | Path) else cls.union([cls.load(q) for q in p]) for p in paths]
+        )
 
     @classmethod
     def load(cls, path: str | Path) -> GraphDataset:
@@ -207,6 +237,39 @@ class GraphDataset:
         meta = {"format": str(arrays.get("format", "")), "format_version": None if version is None else int(version)}
         check_format(meta, path, FORMAT_NAME, FORMAT_VERSION)
         return cls(arrays, path)
+
+    @classmethod
+    def union(cls, parts: list[GraphDataset]) -> GraphDataset:
+        """One world's graphs from several label sources as one world: the files hold the graphs of the
+        same frames (same places, route positions, sequences, cameras and conditions, in the same order)
+        from different labels, for example of two segmenters. Place ids and route positions are kept, so
+        the versions of a frame are one place and fall into one split; sequence names get the source's
+        number (``l1/t00-dawn-spring``) and ``labels`` names every source, joined by `` + ``."""
+        if not parts:
+            raise ValueError("no graph files to join")
+        if len(parts) == 1:
+            return parts[0]
+        first = parts[0]
+        for gd in parts[1:]:
+            if gd.config != first.config:
+                raise ValueError(f"{gd.path} was built with other graph settings than {first.path}: {gd.config}")
+            for name in ("place", "frame_index", "sequence", "camera", "condition"):
+                if not np.array_equal(gd._a[name], first._a[name]):
+                    raise ValueError(
+                        f"{gd.path} and {first.path} are not graphs of the same frames (their {name} differ); "
+                        "a union joins one world's graphs from several label sources"
+                    )
+        sources = [gd.labels for gd in parts]
+        if len(set(sources)) != len(sources):
+            raise ValueError(f"a union needs labels from different sources, got {sources}")
+        a: dict[str, np.ndarray] = {k: first._a[k] for k in ("format", "format_version", "config", "feature_names")}
+        a |= {k: first._a[k] for k in ("classes", "source_format", "source") if k in first._a}
+        a["labels"] = np.array(" + ".join(sources))
+        for k in (*_PER_GRAPH, "place", "frame_index", *_PER_NODE, "edges"):
+            a[k] = np.concatenate([gd._a[k] for gd in parts])
+        a["sequence"] = np.concatenate([np.char.add(f"l{i}/", gd.sequence.astype(str)) for i, gd in enumerate(parts)])
+        a |= _pointers(parts)
+        return cls(a, first.path)
 
     @classmethod
     def concat(cls, parts: list[GraphDataset]) -> GraphDataset:
@@ -226,13 +289,11 @@ class GraphDataset:
                 raise ValueError(f"{gd.path} has labels from {gd.labels!r}, {first.path} from {first.labels!r}")
             if (gd.place < 0).any():
                 raise ValueError(f"{gd.path}: some graphs have no place id (-1); worlds are joined by place")
-        per_graph = ("image_size", "dropped", "camera", "condition", "frame_source")
-        per_node = ("features", "node_labels", "node_uv", "node_xyz", "node_boxes", "node_areas", "node_contour_areas")
         a: dict[str, np.ndarray] = {k: first._a[k] for k in ("format", "format_version", "config", "feature_names")}
         a |= {k: first._a[k] for k in ("classes", "source_format") if k in first._a}
         a["labels"] = np.array(first.labels)
         a["source"] = np.array(" + ".join(str(gd._a["source"]) for gd in parts))
-        for k in (*per_graph, *per_node, "edges"):
+        for k in (*_PER_GRAPH, *_PER_NODE, "edges"):
             a[k] = np.concatenate([gd._a[k] for gd in parts])
         place_off = world_offsets([int(gd.place.max(initial=-1)) for gd in parts])
         pos_off = world_offsets([int(gd.frame_index.max(initial=-1)) for gd in parts])
@@ -242,8 +303,7 @@ class GraphDataset:
             [np.char.add(world_prefix(w), gd.sequence.astype(str)) for w, gd in enumerate(parts)]
         )
         a["world"] = np.concatenate([np.full(len(gd), w, np.int64) for w, gd in enumerate(parts)])
-        for ptr, n in (("node_ptr", "num_nodes"), ("edge_ptr", "num_edges")):
-            a[ptr] = np.concatenate(([0], np.cumsum(np.concatenate([getattr(gd, n) for gd in parts])))).astype(np.int64)
+        a |= _pointers(parts)
         return cls(a, first.path)
 
     def __len__(self) -> int:

@@ -45,6 +45,7 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
         # ill-conditioned model (tests/models/test_swa.py tests the averaging)
         finetune=TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=1, patience=1, lr=3e-4),
         ensemble_labels=(2,),
+        finetune_labels=(1, -1),
         workers=1,
     )
     files = rebuild_defaults(recipe, tmp_path / "work", tmp_path / "out", progress=False)
@@ -85,6 +86,10 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
     tuned = read_checkpoint(tmp_path / "work" / "model-finetune" / "checkpoint.pt")
     assert tuned["train_config"]["init"] == str(tmp_path / "work" / "model" / "checkpoint.pt")
     assert tuned["train_config"]["lr"] == 3e-4
+    # finetune_labels: the fine-tune learnt on each world's graphs of both label sources, as one world each
+    first_run = read_checkpoint(tmp_path / "work" / "model" / "checkpoint.pt")
+    assert tuned["class_to_place"] == first_run["class_to_place"]
+    assert sum(tuned["metrics"]["sizes"].values()) == 2 * sum(first_run["metrics"]["sizes"].values())
     # the ensemble: the model before its fine-tune and one trained on graphs of the shipped segmenter's labels
     ens = Embedder(files["ensemble.onnx"])
     assert ens.info.embedding_dim == 64 and ens.info.raw.get("verification")
@@ -109,3 +114,10 @@ def test_the_recipe_names_the_segmenters_it_can_label_graphs_with():
         Recipe(ensemble_labels=(1,))  # the shipped model's own graphs
     with pytest.raises(ValueError, match="ensemble_labels must name segmenters other than"):
         Recipe(ensemble_labels=(3, -1))  # -1 is 3 here
+    Recipe(finetune_labels=(1, -1))
+    with pytest.raises(ValueError, match="finetune_labels must name each segmenter once"):
+        Recipe(finetune_labels=(3, -1))
+    with pytest.raises(ValueError, match=r"finetune_labels must be -1 or 0\.\.3"):
+        Recipe(finetune_labels=(1, 5))
+    with pytest.raises(ValueError, match="set finetune too"):
+        Recipe(finetune=None, finetune_labels=(1, -1))

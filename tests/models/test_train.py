@@ -314,3 +314,17 @@ def test_a_fine_tune_starts_from_the_checkpoint_and_refuses_another_network(
     with pytest.raises(ValueError, match="other feature columns"):
         cfg = replace(base, features="geometric", init=str(tiny_checkpoint))
         train(tiny_dense_graphs, tmp_path / "bad2", cfg, progress=False)
+
+
+def test_cli_trains_on_one_world_of_two_label_sources(tiny_dense_graphs, tmp_path, capsys):
+    # The same frames "from another segmenter": a union shares its places, where two files would not.
+    arrays = dict(np.load(tiny_dense_graphs, allow_pickle=False))
+    arrays["labels"] = np.array("segmenter other")
+    other = tmp_path / "other.npz"
+    np.savez(other, **arrays)
+    args = ["--out", str(tmp_path / "u"), "--kmax", "50", "--hidden", "32", "--epochs", "1", "--quiet"]
+    assert main([f"{tiny_dense_graphs}+{other}", *args]) == 0
+    c = torch.load(tmp_path / "u" / "checkpoint.pt", weights_only=True)
+    assert c["model_config"]["num_classes"] == 4 and c["metrics"]["sizes"]["train"] % 2 == 0
+    gd = GraphDataset.load(tiny_dense_graphs)
+    assert sum(c["metrics"]["sizes"].values()) == 2 * len(gd)

@@ -1,8 +1,10 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from vpr.runtime.graph import GraphConfig, build_graph
-from vpr.runtime.graph_dataset import GraphDataset, build_graph_dataset
+from vpr.runtime.graph_dataset import GraphDataset, build_graph_dataset, graph_files
 from vpr.runtime.readers import open_dataset
 
 
@@ -86,3 +88,53 @@ def test_several_files_join_as_separate_worlds(tiny_world, tmp_path):
     other = build_graph_dataset(tiny_world, tmp_path / "b.npz", GraphConfig(kmax=10), workers=1, progress=False)
     with pytest.raises(ValueError, match="other graph settings"):
         GraphDataset.load_many([a_path, other])
+
+
+def test_a_union_is_one_world_of_two_label_sources(tiny_world, tiny_segmenter, tmp_path):
+    cfg = GraphConfig(kmax=20)
+    exact_path = build_graph_dataset(tiny_world, tmp_path / "exact.npz", cfg, workers=1, progress=False)
+    seg_path = build_graph_dataset(
+        tiny_world, tmp_path / "seg.npz", cfg, workers=1, progress=False, segmenter=tiny_segmenter
+    )
+    exact, seg = GraphDataset.load(exact_path), GraphDataset.load(seg_path)
+    assert seg.labels != exact.labels
+    both = GraphDataset.union([exact, seg])
+    n = len(exact)
+    assert len(both) == 2 * n and both.labels == f"{exact.labels} + {seg.labels}"
+    # The same places and route positions: the two versions of a frame are one place, in one split.
+    for name in ("place", "frame_index", "camera", "condition"):
+        np.testing.assert_array_equal(getattr(both, name), np.concatenate([getattr(exact, name)] * 2), err_msg=name)
+    assert str(both.sequence[0]).startswith("l0/") and str(both.sequence[n]).startswith("l1/")
+    for i in (0, n - 1):
+        for name in ("labels", "features", "edges"):
+            np.testing.assert_array_equal(getattr(both[i], name), getattr(exact[i], name), err_msg=name)
+            np.testing.assert_array_equal(getattr(both[n + i], name), getattr(seg[i], name), err_msg=name)
+    # Worlds of unions: each union is one world of the concat, its places shifted as a file's would be.
+    two = GraphDataset.load_many([(exact_path, seg_path), [exact_path, seg_path]])
+    assert len(two) == 4 * n and two.labels == both.labels
+    assert two.world.tolist() == [0] * (2 * n) + [1] * (2 * n)
+    np.testing.assert_array_equal(two.place[2 * n :], both.place + both.place.max() + 1)
+    with pytest.raises(ValueError, match="labels from different sources"):
+        GraphDataset.union([exact, GraphDataset.load(exact_path)])
+    other = build_graph_dataset(tiny_world, tmp_path / "k10.npz", GraphConfig(kmax=10), workers=1, progress=False)
+    with pytest.raises(ValueError, match="other graph settings"):
+        GraphDataset.load_many([(exact_path, other)])
+
+
+def test_a_union_refuses_graphs_of_other_frames(tiny_world, tmp_path):
+    exact_path = build_graph_dataset(
+        tiny_world, tmp_path / "exact.npz", GraphConfig(kmax=20), workers=1, progress=False
+    )
+    arrays = dict(np.load(exact_path, allow_pickle=False))
+    arrays["labels"], arrays["frame_index"] = np.array("segmenter x"), arrays["frame_index"][::-1].copy()
+    np.savez(tmp_path / "shuffled.npz", **arrays)
+    with pytest.raises(ValueError, match="not graphs of the same frames \\(their frame_index differ\\)"):
+        GraphDataset.load_many([(exact_path, tmp_path / "shuffled.npz")])
+
+
+def test_the_command_line_joins_label_sources_with_a_plus(tmp_path):
+    assert graph_files("a.npz+b.npz") == (Path("a.npz"), Path("b.npz"))
+    assert graph_files("a.npz") == Path("a.npz")
+    odd = tmp_path / "x+y.npz"
+    odd.write_bytes(b"")
+    assert graph_files(str(odd)) == odd
