@@ -117,8 +117,10 @@ class Recipe:
     finetune: TrainConfig | None = field(default_factory=lambda: FINETUNE)
     #: the fine-tune's training graphs: each world's graphs of these segmenters of the chain (indices as
     #: ``graph_labels``), joined as one world of several label sources (``GraphDataset.union``: the versions
-    #: of a frame are one place); empty: ``graph_labels``' graphs, as the first training's.
-    finetune_labels: tuple[int, ...] = ()
+    #: of a frame are one place); empty: ``graph_labels``' graphs, as the first training's. The shipped model
+    #: (2026-12-17) was fine-tuned on the first fine-tune's and the shipped segmenter's graphs of each world,
+    #: better on the unseen worlds than the fine-tune on the first's alone (``docs/default-model.md``).
+    finetune_labels: tuple[int, ...] = (1, -1)
     workers: int | None = None  # processes for rendering and graphs (default: one per core)
 
     def __post_init__(self) -> None:

@@ -45,7 +45,6 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
         # ill-conditioned model (tests/models/test_swa.py tests the averaging)
         finetune=TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=1, patience=1, lr=3e-4),
         ensemble_labels=(2,),
-        finetune_labels=(1, -1),
         workers=1,
     )
     files = rebuild_defaults(recipe, tmp_path / "work", tmp_path / "out", progress=False)
@@ -114,10 +113,11 @@ def test_the_recipe_names_the_segmenters_it_can_label_graphs_with():
         Recipe(ensemble_labels=(1,))  # the shipped model's own graphs
     with pytest.raises(ValueError, match="ensemble_labels must name segmenters other than"):
         Recipe(ensemble_labels=(3, -1))  # -1 is 3 here
-    Recipe(finetune_labels=(1, -1))
+    assert Recipe().finetune_labels == (1, -1)  # the shipped model's fine-tune: both label sources per world
     with pytest.raises(ValueError, match="finetune_labels must name each segmenter once"):
         Recipe(finetune_labels=(3, -1))
     with pytest.raises(ValueError, match=r"finetune_labels must be -1 or 0\.\.3"):
         Recipe(finetune_labels=(1, 5))
     with pytest.raises(ValueError, match="set finetune too"):
-        Recipe(finetune=None, finetune_labels=(1, -1))
+        Recipe(finetune=None)
+    Recipe(finetune=None, finetune_labels=())
