@@ -417,10 +417,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--finetune-labels",
         type=int,
-        nargs="+",
+        nargs="*",
         default=None,
         help="fine-tune the model on each world's graphs of these segmenters of the chain joined as one world "
-        "(0 the first, -1 the shipped; default: the recipe's, Recipe.finetune_labels)",
+        "(0 the first, -1 the shipped; default: the recipe's, Recipe.finetune_labels; none given: on the "
+        "model's own training graphs, as the model shipped before 2026-12-17)",
     )
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     try:

@@ -121,3 +121,13 @@ def test_the_recipe_names_the_segmenters_it_can_label_graphs_with():
     with pytest.raises(ValueError, match="set finetune too"):
         Recipe(finetune=None)
     Recipe(finetune=None, finetune_labels=())
+
+
+def test_vpr_recipe_names_a_bad_label_index_before_any_work(tmp_path, capsys):
+    from vpr.export.recipe import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--work", str(tmp_path / "work"), "--finetune-labels", "1", "7"])
+    assert exit_info.value.code == 2
+    assert "finetune_labels must be -1 or 0..3, as graph_labels, got 7" in capsys.readouterr().err
+    assert not (tmp_path / "work").exists()
