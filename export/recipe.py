@@ -138,15 +138,20 @@ class Recipe:
                 raise ValueError(f"finetune_labels must be -1 or 0..{n}, as graph_labels, got {index}")
         if self.finetune_labels and self.finetune is None:
             raise ValueError("finetune_labels choose the fine-tune's graphs: set finetune too")
-        tuned = [i % (n + 1) for i in self.finetune_labels]
+        tuned = [self.position(i) for i in self.finetune_labels]
         if len(set(tuned)) != len(tuned):
             raise ValueError(f"finetune_labels must name each segmenter once, got {self.finetune_labels}")
-        used = [i % (n + 1) for i in (self.graph_labels, *self.ensemble_labels)]
+        used = [self.position(i) for i in (self.graph_labels, *self.ensemble_labels)]
         if len(set(used)) != len(used):
             raise ValueError(
                 f"ensemble_labels must name segmenters other than graph_labels', each once: got graph_labels "
                 f"{self.graph_labels} and ensemble_labels {self.ensemble_labels}"
             )
+
+    def position(self, index: int) -> int:
+        """Where a segmenter index of ``graph_labels`` and the like falls in the chain: 0 the first
+        segmenter, i its i-th fine-tune (-1, the shipped one, is the last)."""
+        return index % (len(self.seg_finetunes) + 1)
 
     def to_json(self) -> dict:
         return json.loads(json.dumps(asdict(self)))
@@ -244,8 +249,8 @@ def labelled_graphs(
 ) -> list[Path]:
     """The training worlds' graphs of the labels of ``chain[index]``: ``work/graphs`` for
     ``graph_labels``' segmenter, ``work/graphs-seg<i>`` for another."""
-    i, own = index % len(chain), recipe.graph_labels % len(chain)
-    folder = "graphs" if i == own else f"graphs-seg{i}"
+    i = recipe.position(index)
+    folder = "graphs" if i == recipe.position(recipe.graph_labels) else f"graphs-seg{i}"
     return build_training_graphs(recipe, worlds, chain[i], work, force, progress, folder)
 
 
@@ -284,22 +289,21 @@ def train_default_model(
 
 def train_ensemble(
     recipe: Recipe,
-    worlds: list[Path],
-    chain: list[Path],
+    labelled: dict[int, list[Path]],
     graphs: list[Path],
     work: Path,
     force: bool = False,
     progress: bool = True,
 ) -> Path:
     """``ensemble_labels``' members, each trained as the shipped model on graphs of that segmenter of
-    ``chain`` (``work/graphs-seg<i>``, ``work/model-seg<i>``), exported with the shipped model's
-    checkpoint before its fine-tune (``work/model``, trained on ``graphs`` as the members are: the
+    the chain (``labelled``: ``labelled_graphs`` by chain position; ``work/model-seg<i>``), exported with
+    the shipped model's checkpoint before its fine-tune (``work/model``, trained on ``graphs`` as the members are: the
     ensemble measured in ``bench/generalisation.md``) as one ensemble: ``work/ensemble.onnx``."""
     cfg = replace(recipe.train, features=recipe.features)
     members = []
     for index in recipe.ensemble_labels:
-        i = index % len(chain)
-        files = [str(g) for g in labelled_graphs(recipe, worlds, chain, index, work, force, progress)]
+        i = recipe.position(index)
+        files = [str(g) for g in labelled[i]]
         run = work / f"model-seg{i}"
         members.append(
             _unless_done(run / "checkpoint.pt", force, lambda _, f=files, r=run: train(f, r, cfg, progress=progress))
@@ -359,14 +363,16 @@ def rebuild_defaults(
     seg = chain[-1]  # the shipped segmenter: calibration and the demo database use it
     train_worlds = worlds["train"]
 
-    def all_graphs() -> tuple[list[Path], list[list[Path]] | None]:
-        graphs = labelled_graphs(recipe, train_worlds, chain, recipe.graph_labels, work, force, progress)
-        sources = [
-            labelled_graphs(recipe, train_worlds, chain, i, work, force, progress) for i in recipe.finetune_labels
-        ]
-        return graphs, [list(world) for world in zip(*sources, strict=True)] if sources else None
-
-    graphs, finetune_graphs = step("graphs", all_graphs)
+    # every segmenter's graphs once, by chain position (a position named twice, for example by graph_labels
+    # and finetune_labels, is built once, also with --force)
+    positions = (recipe.graph_labels, *recipe.finetune_labels, *recipe.ensemble_labels)
+    wanted = dict.fromkeys(recipe.position(i) for i in positions)
+    labelled = step(
+        "graphs", lambda: {i: labelled_graphs(recipe, train_worlds, chain, i, work, force, progress) for i in wanted}
+    )
+    graphs = labelled[recipe.position(recipe.graph_labels)]
+    sources = [labelled[recipe.position(i)] for i in recipe.finetune_labels]
+    finetune_graphs = [list(world) for world in zip(*sources, strict=True)] or None
     model = step("model", lambda: train_default_model(recipe, graphs, work, force, progress, finetune_graphs))
     model = step(
         "calibration", lambda: calibrate_default(recipe, model, seg, worlds["calibration"][0], work, force, progress)
@@ -379,7 +385,7 @@ def rebuild_defaults(
             shutil.copyfile(path, out / name)
         files = {name: out / name for name in files}
     if recipe.ensemble_labels:  # not shipped: it stays in work
-        ens = step("ensemble", lambda: train_ensemble(recipe, worlds["train"], chain, graphs, work, force, progress))
+        ens = step("ensemble", lambda: train_ensemble(recipe, labelled, graphs, work, force, progress))
         calibration = worlds["calibration"][0]
         files[ENSEMBLE] = step(
             "ensemble calibration",

@@ -192,6 +192,13 @@ _PER_GRAPH = ("image_size", "dropped", "camera", "condition", "frame_source")
 _PER_NODE = ("features", "node_labels", "node_uv", "node_xyz", "node_boxes", "node_areas", "node_contour_areas")
 
 
+def _check_settings(parts: list[GraphDataset]) -> None:
+    """Files joined into one dataset must share the graph settings (``GraphConfig``)."""
+    for gd in parts[1:]:
+        if gd.config != parts[0].config:
+            raise ValueError(f"{gd.path} was built with other graph settings than {parts[0].path}: {gd.config}")
+
+
 def _pointers(parts: list[GraphDataset]) -> dict[str, np.ndarray]:
     """``node_ptr`` and ``edge_ptr`` of the files' graphs one after another."""
     return {
@@ -249,10 +256,9 @@ class GraphDataset:
             raise ValueError("no graph files to join")
         if len(parts) == 1:
             return parts[0]
+        _check_settings(parts)
         first = parts[0]
         for gd in parts[1:]:
-            if gd.config != first.config:
-                raise ValueError(f"{gd.path} was built with other graph settings than {first.path}: {gd.config}")
             for name in ("place", "frame_index", "sequence", "camera", "condition"):
                 if not np.array_equal(gd._a[name], first._a[name]):
                     raise ValueError(
@@ -281,10 +287,9 @@ class GraphDataset:
             raise ValueError("no graph files to join")
         if len(parts) == 1:
             return parts[0]
+        _check_settings(parts)
         first = parts[0]
         for gd in parts:
-            if gd.config != first.config:
-                raise ValueError(f"{gd.path} was built with other graph settings than {first.path}: {gd.config}")
             if gd.labels != first.labels:
                 raise ValueError(f"{gd.path} has labels from {gd.labels!r}, {first.path} from {first.labels!r}")
             if (gd.place < 0).any():
