@@ -56,6 +56,12 @@ from vpr.sim.config import preset as sim_preset
 from vpr.sim.generate import generate_dataset
 
 SEGMENTER, MODEL, DATABASE, ENSEMBLE = "segmenter.onnx", "default.onnx", "places.npz", "ensemble.onnx"
+#: a label source of ``Recipe.finetune_labels`` beside the chain's segmenters: the training worlds' own
+#: label images (exact labels; graphs in ``work/graphs-frame``)
+FRAME_LABELS = "frame"
+#: a label source: a segmenter of the chain (0 the first, i its i-th fine-tune, -1 the shipped one) or
+#: ``FRAME_LABELS``
+LabelSource = int | str
 
 
 def _training_worlds() -> tuple[SimConfig, ...]:
@@ -120,7 +126,9 @@ class Recipe:
     #: of a frame are one place); empty: ``graph_labels``' graphs, as the first training's. The shipped model
     #: (2026-12-17) was fine-tuned on the first fine-tune's and the shipped segmenter's graphs of each world,
     #: better on the unseen worlds than the fine-tune on the first's alone (``docs/default-model.md``).
-    finetune_labels: tuple[int, ...] = (1, -1)
+    #: ``FRAME_LABELS`` adds the worlds' label images: ``(1, -1, "frame")`` was tried and not shipped (better
+    #: with exact labels only).
+    finetune_labels: tuple[LabelSource, ...] = (1, -1)
     workers: int | None = None  # processes for rendering and graphs (default: one per core)
 
     def __post_init__(self) -> None:
@@ -134,13 +142,16 @@ class Recipe:
                     f"fine-tunes), got {index}"
                 )
         for index in self.finetune_labels:
-            if not -1 <= index <= n:
-                raise ValueError(f"finetune_labels must be -1 or 0..{n}, as graph_labels, got {index}")
+            if index != FRAME_LABELS and not (isinstance(index, int) and -1 <= index <= n):
+                raise ValueError(
+                    f"finetune_labels must be -1 or 0..{n}, as graph_labels, or {FRAME_LABELS!r} (the label "
+                    f"images), got {index!r}"
+                )
         if self.finetune_labels and self.finetune is None:
             raise ValueError("finetune_labels choose the fine-tune's graphs: set finetune too")
         tuned = [self.position(i) for i in self.finetune_labels]
         if len(set(tuned)) != len(tuned):
-            raise ValueError(f"finetune_labels must name each segmenter once, got {self.finetune_labels}")
+            raise ValueError(f"finetune_labels must name each label source once, got {self.finetune_labels}")
         used = [self.position(i) for i in (self.graph_labels, *self.ensemble_labels)]
         if len(set(used)) != len(used):
             raise ValueError(
@@ -148,10 +159,10 @@ class Recipe:
                 f"{self.graph_labels} and ensemble_labels {self.ensemble_labels}"
             )
 
-    def position(self, index: int) -> int:
+    def position(self, index: LabelSource) -> LabelSource:
         """Where a segmenter index of ``graph_labels`` and the like falls in the chain: 0 the first
-        segmenter, i its i-th fine-tune (-1, the shipped one, is the last)."""
-        return index % (len(self.seg_finetunes) + 1)
+        segmenter, i its i-th fine-tune (-1, the shipped one, is the last); ``FRAME_LABELS`` stays itself."""
+        return index if index == FRAME_LABELS else index % (len(self.seg_finetunes) + 1)
 
     def to_json(self) -> dict:
         return json.loads(json.dumps(asdict(self)))
@@ -224,13 +235,14 @@ def finetune_default_segmenter(
 def build_training_graphs(
     recipe: Recipe,
     worlds: list[Path],
-    segmenter: Path,
+    segmenter: Path | None,
     work: Path,
     force: bool = False,
     progress: bool = True,
     folder: str = "graphs",
 ) -> list[Path]:
-    """One graph file per training world, of the segmenter's labels: ``work/FOLDER/<world>.npz``."""
+    """One graph file per training world, of the segmenter's labels (None: of the worlds' label images):
+    ``work/FOLDER/<world>.npz``."""
     cfg = GraphConfig(features=recipe.features)
     options = {"config": cfg, "workers": recipe.workers, "segmenter": segmenter, "progress": progress}
     return [
@@ -242,14 +254,17 @@ def labelled_graphs(
     recipe: Recipe,
     worlds: list[Path],
     chain: list[Path],
-    index: int,
+    index: LabelSource,
     work: Path,
     force: bool = False,
     progress: bool = True,
 ) -> list[Path]:
     """The training worlds' graphs of the labels of ``chain[index]``: ``work/graphs`` for
-    ``graph_labels``' segmenter, ``work/graphs-seg<i>`` for another."""
+    ``graph_labels``' segmenter, ``work/graphs-seg<i>`` for another; of their label images for
+    ``FRAME_LABELS``: ``work/graphs-frame``."""
     i = recipe.position(index)
+    if i == FRAME_LABELS:
+        return build_training_graphs(recipe, worlds, None, work, force, progress, "graphs-frame")
     folder = "graphs" if i == recipe.position(recipe.graph_labels) else f"graphs-seg{i}"
     return build_training_graphs(recipe, worlds, chain[i], work, force, progress, folder)
 
@@ -289,7 +304,7 @@ def train_default_model(
 
 def train_ensemble(
     recipe: Recipe,
-    labelled: dict[int, list[Path]],
+    labelled: dict[LabelSource, list[Path]],
     graphs: list[Path],
     work: Path,
     force: bool = False,
@@ -400,6 +415,18 @@ def rebuild_defaults(
     return files
 
 
+def _label_source(text: str) -> LabelSource:
+    """``--finetune-labels``' items: a segmenter index or ``FRAME_LABELS``."""
+    if text == FRAME_LABELS:
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"a label source is a segmenter index (0, 1, ..., -1) or {FRAME_LABELS!r}, got {text!r}"
+        ) from None
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="vpr-recipe",
@@ -422,12 +449,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--finetune-labels",
-        type=int,
+        type=_label_source,
         nargs="*",
         default=None,
-        help="fine-tune the model on each world's graphs of these segmenters of the chain joined as one world "
-        "(0 the first, -1 the shipped; default: the recipe's, Recipe.finetune_labels; none given: on the "
-        "model's own training graphs, as the model shipped before 2026-12-17)",
+        help=f"fine-tune the model on each world's graphs of these label sources joined as one world: "
+        f"segmenters of the chain (0 the first, -1 the shipped) or {FRAME_LABELS} (the worlds' label images); "
+        "default: the recipe's, Recipe.finetune_labels; none given: on the model's own training graphs, as the "
+        "model shipped before 2026-12-17",
     )
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     try:

@@ -45,6 +45,7 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
         # ill-conditioned model (tests/models/test_swa.py tests the averaging)
         finetune=TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=1, patience=1, lr=3e-4),
         ensemble_labels=(2,),
+        finetune_labels=(1, -1, "frame"),  # two segmenters' labels and the worlds' label images
         workers=1,
     )
     files = rebuild_defaults(recipe, tmp_path / "work", tmp_path / "out", progress=False)
@@ -85,10 +86,13 @@ def test_the_recipe_makes_a_working_segmenter_model_and_database(tmp_path):
     tuned = read_checkpoint(tmp_path / "work" / "model-finetune" / "checkpoint.pt")
     assert tuned["train_config"]["init"] == str(tmp_path / "work" / "model" / "checkpoint.pt")
     assert tuned["train_config"]["lr"] == 3e-4
-    # finetune_labels: the fine-tune learnt on each world's graphs of both label sources, as one world each
+    # finetune_labels: the fine-tune learnt on each world's graphs of the three label sources, as one world each
     first_run = read_checkpoint(tmp_path / "work" / "model" / "checkpoint.pt")
     assert tuned["class_to_place"] == first_run["class_to_place"]
-    assert sum(tuned["metrics"]["sizes"].values()) == 2 * sum(first_run["metrics"]["sizes"].values())
+    assert sum(tuned["metrics"]["sizes"].values()) == 3 * sum(first_run["metrics"]["sizes"].values())
+    exact = sorted((tmp_path / "work" / "graphs-frame").glob("*.npz"))
+    assert [g.name for g in exact] == [g.name for g in graphs]
+    assert all(GraphDataset.load(g).labels == "frame" for g in exact)
     # the ensemble: the model before its fine-tune and one trained on graphs of the shipped segmenter's labels
     ens = Embedder(files["ensemble.onnx"])
     assert ens.info.embedding_dim == 64 and ens.info.raw.get("verification")
@@ -114,10 +118,15 @@ def test_the_recipe_names_the_segmenters_it_can_label_graphs_with():
     with pytest.raises(ValueError, match="ensemble_labels must name segmenters other than"):
         Recipe(ensemble_labels=(3, -1))  # -1 is 3 here
     assert Recipe().finetune_labels == (1, -1)  # the shipped model's fine-tune: both label sources per world
-    with pytest.raises(ValueError, match="finetune_labels must name each segmenter once"):
+    with pytest.raises(ValueError, match="finetune_labels must name each label source once"):
         Recipe(finetune_labels=(3, -1))
     with pytest.raises(ValueError, match=r"finetune_labels must be -1 or 0\.\.3"):
         Recipe(finetune_labels=(1, 5))
+    Recipe(finetune_labels=(1, -1, "frame"))  # the worlds' label images as a third source
+    with pytest.raises(ValueError, match="or 'frame' \\(the label images\\), got 'exact'"):
+        Recipe(finetune_labels=(1, "exact"))
+    with pytest.raises(ValueError, match="finetune_labels must name each label source once"):
+        Recipe(finetune_labels=("frame", 1, "frame"))
     with pytest.raises(ValueError, match="set finetune too"):
         Recipe(finetune=None)
     Recipe(finetune=None, finetune_labels=())
@@ -129,5 +138,11 @@ def test_vpr_recipe_names_a_bad_label_index_before_any_work(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["--work", str(tmp_path / "work"), "--finetune-labels", "1", "7"])
     assert exit_info.value.code == 2
-    assert "finetune_labels must be -1 or 0..3, as graph_labels, got 7" in capsys.readouterr().err
+    assert "finetune_labels must be -1 or 0..3, as graph_labels, or 'frame' (the label images), got 7" in (
+        capsys.readouterr().err
+    )
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--work", str(tmp_path / "work"), "--finetune-labels", "1", "labels"])
+    assert exit_info.value.code == 2
+    assert "a label source is a segmenter index (0, 1, ..., -1) or 'frame', got 'labels'" in capsys.readouterr().err
     assert not (tmp_path / "work").exists()
