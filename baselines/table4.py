@@ -4,14 +4,21 @@ the searched pairs, the chosen pair of a row and the runs that are its seeds, an
 A run is the dict ``bench/table4.py`` writes per training run: ``name`` (the row), ``seed``, ``setting``,
 ``lr``, ``hidden``, ``budget`` (its epoch limit), ``converged`` (stopped by early stopping before the
 budget), ``val_accuracy`` (the best epoch's), ``val_graphs`` (the validation set's size), ``accuracy``
-(test) and more.
+(test) and more; ``train_config``, ``split_config`` (``asdict`` of the run's configs) and ``graphs`` (the
+graph file's ``dataset_digest``) say which run it is, so that a run in a committed results file is not
+trained again on another machine (``recorded_run``).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import statistics
 from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
 
 from vpr.models.train import TABLE2
 
@@ -47,7 +54,37 @@ def same_config(saved: dict | None, cfg: object) -> bool:
     ``TrainConfig`` grew a field). A field the dataclass no longer has makes it another run."""
     if saved is None:
         return False
-    return asdict(type(cfg)()) | saved == asdict(cfg)
+    return _plain(asdict(type(cfg)()) | saved) == _plain(asdict(cfg))
+
+
+def _plain(doc: dict) -> object:
+    """``doc`` as JSON reads it back (tuples as lists): a config from a results file compares equal to the
+    same config from a checkpoint."""
+    return json.loads(json.dumps(doc))
+
+
+def dataset_digest(path: Path) -> str:
+    """A digest of a graph file's arrays (names, dtypes, shapes and values): the same graphs give the same
+    digest however the file was written (an ``.npz`` holds its write time, so the bytes differ)."""
+    digest = hashlib.sha256()
+    with np.load(path, allow_pickle=False) as npz:
+        for name in sorted(npz.files):
+            a = np.ascontiguousarray(npz[name])
+            digest.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+            digest.update(a.tobytes())
+    return digest.hexdigest()[:16]
+
+
+def recorded_run(results: list[dict], cfg: object, split_cfg: object, graphs: str) -> dict | None:
+    """The run in ``results`` (a results file read again) trained with ``cfg`` and ``split_cfg`` on the
+    graphs of digest ``graphs``, or None. Runs are seeded, so a recorded one need not be trained again (after a
+    change of the code it is the same run up to floating point, not bit for bit); a run recorded without its
+    configs (an older file) is never reused."""
+    for r in results:
+        if r.get("graphs") == graphs and same_config(r.get("train_config"), cfg):
+            if same_config(r.get("split_config"), split_cfg):
+                return r
+    return None
 
 
 def same_run(a: dict, b: dict) -> bool:

@@ -22,8 +22,9 @@ the largest GSAP node score s_i on the test graphs (seed 0); open-set Recall@1 (
 held out of training, their other drives searched against their reference drive; one run, seed 0)
 with the compact 256-d embedding and with the paper's full descriptor x_gd. Two runs go at a time, one
 thread each. A run already in ``OUT-runs/`` (``--runs``) with the same configuration is read, not trained
-again.
-Writes ``OUT.md`` and ``OUT.json`` after every run.
+again, and so is a run recorded in ``OUT.json`` with the same configuration and graphs (the graph file's
+arrays' digest): the committed results file resumes the table on a machine without the run folder
+(delete it to train every run again). Writes ``OUT.md`` and ``OUT.json`` after every run.
 
 The paper's own protocol (its section 5.1, AirSim: forward car camera and downward UAV camera, one
 condition, the mixed set cut 6:2:2, 10 seeds) with ``--search``: every row first trains seed 0 with
@@ -52,11 +53,22 @@ import multiprocessing as mp
 import signal
 import sys
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 from vpr.baselines.report import plot_per_epoch
-from vpr.baselines.table4 import PAPER, SEARCH, best_pair, chosen_runs, fmt, full_seed0, same_config, same_run
+from vpr.baselines.table4 import (
+    PAPER,
+    SEARCH,
+    best_pair,
+    chosen_runs,
+    dataset_digest,
+    fmt,
+    full_seed0,
+    recorded_run,
+    same_config,
+    same_run,
+)
 from vpr.runtime.readers.cli import comma_values
 
 ROWS = {
@@ -85,17 +97,25 @@ def _reusable(ckpt: Path, cfg: object, split_cfg: object) -> dict | None:
     return saved if same else None
 
 
-def _run(job: tuple[str, dict, int, str, str, int, int, str, bool]) -> dict:
-    name, overrides, seed, graphs, out, epochs, patience, setting, search = job
+def _configs(job: tuple) -> tuple[object, object]:
+    """A job's training and split configuration."""
+    from vpr.models.data import SplitConfig
+    from vpr.models.train import TrainConfig
+
+    _, overrides, seed, _, _, epochs, patience, setting, _, _ = job
+    cfg = replace(TrainConfig(seed=seed, epochs=epochs, patience=patience), **overrides)
+    return cfg, SplitConfig(setting=setting, seed=seed)
+
+
+def _run(job: tuple[str, dict, int, str, str, int, int, str, bool, str]) -> dict:
+    name, overrides, seed, graphs, out, epochs, _, setting, search, digest = job
     import torch
 
     torch.set_num_threads(1)
-    from vpr.models.data import SplitConfig
     from vpr.models.evaluate import evaluate_checkpoint
-    from vpr.models.train import TrainConfig, train
+    from vpr.models.train import train
 
-    cfg = replace(TrainConfig(seed=seed, epochs=epochs, patience=patience), **overrides)
-    split_cfg = SplitConfig(setting=setting, seed=seed)
+    cfg, split_cfg = _configs(job)
     tag = "".join(f"-{k}{overrides[k]:g}" for k in ("lr", "hidden") if k in overrides)  # a searched pair
     tag += f"-search{epochs}" if search else ""  # a searched run on a smaller budget than the seeds'
     run_dir = Path(out) / f"{name.replace(' ', '-')}-{setting}{tag}-s{seed}"
@@ -126,6 +146,9 @@ def _run(job: tuple[str, dict, int, str, str, int, int, str, bool]) -> dict:
         "seconds": m["seconds"],
         "code_version": saved["code_version"],
         "reused": reused,
+        "train_config": asdict(cfg),
+        "split_config": asdict(split_cfg),
+        "graphs": digest,
     }
     if setting == "mixed" and cfg.gsap_order == "paper":
         shuffled, _ = evaluate_checkpoint(ckpt, graphs, shuffle_nodes=seed)
@@ -171,8 +194,11 @@ def main() -> None:
         overrides = ROWS[row] | ({"lr": pair[0], "hidden": pair[1]} if pair else {})
         small = search and args.search_epochs < args.epochs
         epochs = args.search_epochs if small else args.epochs
-        return (row, overrides, seed, str(args.graphs), str(runs_dir), epochs, args.patience, setting, small)
+        return (row, overrides, seed, str(args.graphs), str(runs_dir), epochs, args.patience, setting, small, digest)
 
+    digest = dataset_digest(args.graphs)
+    recorded = args.out.with_suffix(".json")
+    args.recorded = json.loads(recorded.read_text()) if recorded.is_file() else []
     results: list[dict] = []
     # SIGTERM (kill, a job scheduler) exits through the pool's context manager, which terminates the
     # workers; the default action would end this process alone and leave them training as orphans
@@ -204,13 +230,24 @@ def _exit_on_sigterm(signum: int, frame: object) -> None:
 
 def _run_all(pool: object, jobs: list[tuple], results: list[dict], rows: list[str], args, planned: int) -> None:
     """Run ``jobs`` on the pool, adding each result to ``results`` (a run already there, the searched
-    seed 0 of a chosen pair, is not added twice) and rewriting the table after each."""
+    seed 0 of a chosen pair, is not added twice) and rewriting the table after each. A job recorded in
+    the results file the call started from (``args.recorded``, with its configs and graphs) is read from
+    it, not trained again."""
     t0 = time.perf_counter()
-    for i, res in enumerate(pool.imap_unordered(_run, jobs), 1):
+    to_train = []
+    for j in jobs:
+        res = recorded_run(args.recorded, *_configs(j), j[-1])
+        if res is None:
+            to_train.append(j)
+        elif not any(same_run(res, r) for r in results):
+            results.append(res | {"reused": True})
+    print(f"{len(jobs) - len(to_train)} of {len(jobs)} runs read from {args.out.with_suffix('.json')}", flush=True)
+    for i, res in enumerate(pool.imap_unordered(_run, to_train), 1):
         if not any(same_run(res, r) for r in results):
             results.append(res)
-        print(f"[{i}/{len(jobs)} {time.perf_counter() - t0:.0f}s] {res}", flush=True)
+        print(f"[{i}/{len(to_train)} {time.perf_counter() - t0:.0f}s] {res}", flush=True)
         _write(results, rows, args, planned)
+    _write(results, rows, args, planned)
 
 
 def _write(results: list[dict], rows: list[str], args: argparse.Namespace, planned: int) -> None:

@@ -75,3 +75,38 @@ def test_a_run_saved_before_the_config_gained_a_field_is_the_same_run_and_one_of
     assert not same_config(None, cfg)
     assert same_config(asdict(SplitConfig(seed=3)), SplitConfig(seed=3))
     assert not same_config(asdict(SplitConfig(seed=3)), SplitConfig(seed=4))
+
+
+def test_a_graph_files_digest_is_of_its_arrays_not_of_its_bytes(tmp_path):
+    import numpy as np
+
+    from vpr.baselines.table4 import dataset_digest
+
+    rng = np.random.default_rng(0)
+    arrays = {"x": rng.normal(size=(5, 3)).astype(np.float32), "label": np.arange(5)}
+    np.savez_compressed(tmp_path / "a.npz", **arrays)
+    np.savez(tmp_path / "b.npz", **arrays)  # not compressed: other bytes
+    assert (tmp_path / "a.npz").read_bytes() != (tmp_path / "b.npz").read_bytes()
+    assert dataset_digest(tmp_path / "a.npz") == dataset_digest(tmp_path / "b.npz")
+    arrays["x"][2, 1] += 1e-3
+    np.savez(tmp_path / "c.npz", **arrays)
+    np.savez(tmp_path / "d.npz", **(arrays | {"label": arrays["label"].astype(np.int32)}))
+    assert len({dataset_digest(tmp_path / f"{n}.npz") for n in "acd"}) == 3
+
+
+def test_a_recorded_run_is_found_by_its_configs_and_graphs_as_json_reads_them_back():
+    import json
+    from dataclasses import asdict, replace
+
+    from vpr.baselines.table4 import recorded_run
+    from vpr.models.data import SplitConfig
+    from vpr.models.train import TrainConfig
+
+    cfg, split = TrainConfig(seed=2, lr=1e-4, epochs=20), SplitConfig(seed=2)
+    rec = run(2, (1e-4, 128), 20, train_config=asdict(cfg), split_config=asdict(split), graphs="abc")
+    results = json.loads(json.dumps([run(1, (1e-4, 128), 20), rec]))  # tuples come back as lists
+    assert recorded_run(results, cfg, split, "abc") == results[1]
+    assert recorded_run(results, cfg, split, "another") is None  # other graphs
+    assert recorded_run(results, replace(cfg, hidden=256), split, "abc") is None
+    assert recorded_run(results, cfg, replace(split, test_cameras=("down",)), "abc") is None
+    assert recorded_run(results[:1], TrainConfig(seed=1, lr=1e-4, epochs=20), SplitConfig(seed=1), "abc") is None
