@@ -306,8 +306,11 @@ def test_a_fine_tune_starts_from_the_checkpoint_and_refuses_another_network(
     # an almost-zero learning rate: the fine-tune keeps the starting weights; a fresh run has its own
     assert all(torch.allclose(tuned["state_dict"][k], start["state_dict"][k], atol=1e-6) for k in weights)
     assert not all(torch.allclose(fresh["state_dict"][k], start["state_dict"][k], atol=1e-3) for k in weights)
-    # it starts where the checkpoint was, not at chance: its test accuracy is the checkpoint's
-    assert tuned["metrics"]["test_accuracy"] == pytest.approx(start["metrics"]["test_accuracy"], abs=0.02)
+    # it starts where the checkpoint was, not at chance: its test accuracy is the checkpoint's, within two
+    # test graphs (the epoch moves BatchNorm's running statistics, whatever the learning rate; a graph near
+    # a decision boundary may flip, as one did in CI: 14 of 32 right against 13)
+    two_graphs = 2.01 / tuned["metrics"]["sizes"]["test"]
+    assert tuned["metrics"]["test_accuracy"] == pytest.approx(start["metrics"]["test_accuracy"], abs=two_graphs)
     assert tuned["train_config"]["init"] == str(tiny_checkpoint)
     with pytest.raises(ValueError, match=r"another network.*hidden"):
         train(tiny_dense_graphs, tmp_path / "bad", replace(base, hidden=64, init=str(tiny_checkpoint)), progress=False)
