@@ -55,6 +55,7 @@ import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
+from typing import NamedTuple
 
 from vpr.baselines.report import plot_per_epoch
 from vpr.baselines.table4 import (
@@ -97,25 +98,40 @@ def _reusable(ckpt: Path, cfg: object, split_cfg: object) -> dict | None:
     return saved if same else None
 
 
-def _configs(job: tuple) -> tuple[object, object]:
-    """A job's training and split configuration."""
-    from vpr.models.data import SplitConfig
-    from vpr.models.train import TrainConfig
+class Job(NamedTuple):
+    """One training run to make: a row of the table with its overrides of ``TrainConfig``, a seed and a split
+    setting, on the graph file ``graphs`` (of digest ``digest``), saved under ``out``; ``search`` marks a
+    searched run on a smaller budget than the seeds'."""
 
-    _, overrides, seed, _, _, epochs, patience, setting, _, _ = job
-    cfg = replace(TrainConfig(seed=seed, epochs=epochs, patience=patience), **overrides)
-    return cfg, SplitConfig(setting=setting, seed=seed)
+    row: str
+    overrides: dict
+    seed: int
+    graphs: str
+    out: str
+    epochs: int
+    patience: int
+    setting: str
+    search: bool
+    digest: str
+
+    def configs(self) -> tuple[object, object]:
+        """The run's training and split configuration."""
+        from vpr.models.data import SplitConfig
+        from vpr.models.train import TrainConfig
+
+        cfg = replace(TrainConfig(seed=self.seed, epochs=self.epochs, patience=self.patience), **self.overrides)
+        return cfg, SplitConfig(setting=self.setting, seed=self.seed)
 
 
-def _run(job: tuple[str, dict, int, str, str, int, int, str, bool, str]) -> dict:
-    name, overrides, seed, graphs, out, epochs, _, setting, search, digest = job
+def _run(job: Job) -> dict:
     import torch
 
     torch.set_num_threads(1)
     from vpr.models.evaluate import evaluate_checkpoint
     from vpr.models.train import train
 
-    cfg, split_cfg = _configs(job)
+    name, overrides, seed, graphs, out, epochs, _, setting, search, digest = job
+    cfg, split_cfg = job.configs()
     tag = "".join(f"-{k}{overrides[k]:g}" for k in ("lr", "hidden") if k in overrides)  # a searched pair
     tag += f"-search{epochs}" if search else ""  # a searched run on a smaller budget than the seeds'
     run_dir = Path(out) / f"{name.replace(' ', '-')}-{setting}{tag}-s{seed}"
@@ -190,11 +206,11 @@ def main() -> None:
     if not 1 <= args.search_epochs <= args.epochs:
         ap.error(f"--search-epochs must be between 1 and --epochs ({args.epochs}), got {args.search_epochs}")
 
-    def job(row: str, seed: int, setting: str, pair: tuple[float, int] | None = None, search: bool = False) -> tuple:
+    def job(row: str, seed: int, setting: str, pair: tuple[float, int] | None = None, search: bool = False) -> Job:
         overrides = ROWS[row] | ({"lr": pair[0], "hidden": pair[1]} if pair else {})
         small = search and args.search_epochs < args.epochs
         epochs = args.search_epochs if small else args.epochs
-        return (row, overrides, seed, str(args.graphs), str(runs_dir), epochs, args.patience, setting, small, digest)
+        return Job(row, overrides, seed, str(args.graphs), str(runs_dir), epochs, args.patience, setting, small, digest)
 
     digest = dataset_digest(args.graphs)
     recorded = args.out.with_suffix(".json")
@@ -212,7 +228,7 @@ def main() -> None:
             seeds = [job(r, s, "mixed", best[r]) for s in range(args.seeds) for r in rows]
             # a chosen pair's searched run that stopped early is its full run: it is the row's seed 0
             full0 = {r: full_seed0(results, r, best[r], args.search_epochs, args.epochs) for r in rows}
-            seeds = [j for j in seeds if not (j[2] == 0 and full0[j[0]] is not None)]
+            seeds = [j for j in seeds if not (j.seed == 0 and full0[j.row] is not None)]
             planned = len(results) + len(seeds)
             _run_all(pool, seeds, results, rows, args, planned)
         else:
@@ -228,7 +244,7 @@ def _exit_on_sigterm(signum: int, frame: object) -> None:
     sys.exit(128 + signum)
 
 
-def _run_all(pool: object, jobs: list[tuple], results: list[dict], rows: list[str], args, planned: int) -> None:
+def _run_all(pool: object, jobs: list[Job], results: list[dict], rows: list[str], args, planned: int) -> None:
     """Run ``jobs`` on the pool, adding each result to ``results`` (a run already there, the searched
     seed 0 of a chosen pair, is not added twice) and rewriting the table after each. A job recorded in
     the results file the call started from (``args.recorded``, with its configs and graphs) is read from
@@ -236,7 +252,7 @@ def _run_all(pool: object, jobs: list[tuple], results: list[dict], rows: list[st
     t0 = time.perf_counter()
     to_train = []
     for j in jobs:
-        res = recorded_run(args.recorded, *_configs(j), j[-1])
+        res = recorded_run(args.recorded, *j.configs(), j.digest)
         if res is None:
             to_train.append(j)
         elif not any(same_run(res, r) for r in results):
