@@ -80,11 +80,13 @@ def recorded_run(results: list[dict], cfg: object, split_cfg: object, graphs: st
     graphs of digest ``graphs``, or None. Runs are seeded, so a recorded one need not be trained again (after a
     change of the code it is the same run up to floating point, not bit for bit); a run recorded without its
     configs (an older file) is never reused."""
-    for r in results:
-        if r.get("graphs") == graphs and same_config(r.get("train_config"), cfg):
-            if same_config(r.get("split_config"), split_cfg):
-                return r
-    return None
+    return next((r for r in results if r.get("graphs") == graphs and same_configs(r, cfg, split_cfg)), None)
+
+
+def same_configs(doc: dict, cfg: object, split_cfg: object) -> bool:
+    """Whether a checkpoint or a recorded run (``doc``, with ``train_config`` and ``split_config``) was
+    trained with ``cfg`` and ``split_cfg`` (``same_config`` of each)."""
+    return same_config(doc.get("train_config"), cfg) and same_config(doc.get("split_config"), split_cfg)
 
 
 def same_run(a: dict, b: dict) -> bool:

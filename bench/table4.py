@@ -67,7 +67,7 @@ from vpr.baselines.table4 import (
     fmt,
     full_seed0,
     recorded_run,
-    same_config,
+    same_configs,
     same_run,
 )
 from vpr.runtime.readers.cli import comma_values
@@ -88,14 +88,13 @@ ROWS = {
 
 def _reusable(ckpt: Path, cfg: object, split_cfg: object) -> dict | None:
     """The checkpoint of a run already on disk with the same training and split configuration (runs are
-    seeded and reproducible, so it need not be trained again; ``same_config``), or None."""
+    seeded and reproducible, so it need not be trained again; ``same_configs``), or None."""
     if not ckpt.is_file():
         return None
     import torch
 
     saved = torch.load(ckpt, map_location="cpu", weights_only=False)
-    same = same_config(saved.get("train_config"), cfg) and same_config(saved.get("split_config"), split_cfg)
-    return saved if same else None
+    return saved if same_configs(saved, cfg, split_cfg) else None
 
 
 class Job(NamedTuple):
@@ -130,31 +129,30 @@ def _run(job: Job) -> dict:
     from vpr.models.evaluate import evaluate_checkpoint
     from vpr.models.train import train
 
-    name, overrides, seed, graphs, out, epochs, _, setting, search, digest = job
     cfg, split_cfg = job.configs()
-    tag = "".join(f"-{k}{overrides[k]:g}" for k in ("lr", "hidden") if k in overrides)  # a searched pair
-    tag += f"-search{epochs}" if search else ""  # a searched run on a smaller budget than the seeds'
-    run_dir = Path(out) / f"{name.replace(' ', '-')}-{setting}{tag}-s{seed}"
+    tag = "".join(f"-{k}{job.overrides[k]:g}" for k in ("lr", "hidden") if k in job.overrides)  # a searched pair
+    tag += f"-search{job.epochs}" if job.search else ""  # a searched run on a smaller budget than the seeds'
+    run_dir = Path(job.out) / f"{job.row.replace(' ', '-')}-{job.setting}{tag}-s{job.seed}"
     t0 = time.perf_counter()
     ckpt = run_dir / "checkpoint.pt"
     saved = _reusable(ckpt, cfg, split_cfg)
     reused = saved is not None
     if saved is None:
-        ckpt = train(graphs, run_dir, cfg, split_cfg, progress=False)
+        ckpt = train(job.graphs, run_dir, cfg, split_cfg, progress=False)
         saved = torch.load(ckpt, weights_only=False)
     m = saved["metrics"]
     history = json.loads((Path(ckpt).parent / "metrics.json").read_text())["history"]
     row = {
-        "name": name,
+        "name": job.row,
         "lr": cfg.lr,
         "hidden": cfg.hidden,
         "val_accuracy": max(h["val_accuracy"] for h in history),
         "val_graphs": m["sizes"]["val"],
-        "converged": m["epochs_run"] < epochs,
-        "budget": epochs,
+        "converged": m["epochs_run"] < job.epochs,
+        "budget": job.epochs,
         "train_accuracy": [h.get("train_accuracy") for h in history],
-        "seed": seed,
-        "setting": setting,
+        "seed": job.seed,
+        "setting": job.setting,
         "accuracy": m["test_accuracy"],
         "recall@1": m["recall@1"],
         "epochs": m["epochs_run"],
@@ -164,16 +162,16 @@ def _run(job: Job) -> dict:
         "reused": reused,
         "train_config": asdict(cfg),
         "split_config": asdict(split_cfg),
-        "graphs": digest,
+        "graphs": job.digest,
     }
-    if setting == "mixed" and cfg.gsap_order == "paper":
-        shuffled, _ = evaluate_checkpoint(ckpt, graphs, shuffle_nodes=seed)
+    if job.setting == "mixed" and cfg.gsap_order == "paper":
+        shuffled, _ = evaluate_checkpoint(ckpt, job.graphs, shuffle_nodes=job.seed)
         row["shuffled_accuracy"] = shuffled["accuracy"]
-    if setting == "mixed" and cfg.pooling == "gsap" and seed == 0:
-        plain, _ = evaluate_checkpoint(ckpt, graphs)
+    if job.setting == "mixed" and cfg.pooling == "gsap" and job.seed == 0:
+        plain, _ = evaluate_checkpoint(ckpt, job.graphs)
         row["gsap_score_max"] = plain["gsap_score_max"]
-    if setting == "open-set":
-        x_gd, _ = evaluate_checkpoint(ckpt, graphs, embedding="x_gd")
+    if job.setting == "open-set":
+        x_gd, _ = evaluate_checkpoint(ckpt, job.graphs, embedding="x_gd")
         row["recall@1 x_gd"] = x_gd["recall@1"]
     row["wall_seconds"] = time.perf_counter() - t0
     return row
@@ -258,12 +256,13 @@ def _run_all(pool: object, jobs: list[Job], results: list[dict], rows: list[str]
         elif not any(same_run(res, r) for r in results):
             results.append(res | {"reused": True})
     print(f"{len(jobs) - len(to_train)} of {len(jobs)} runs read from {args.out.with_suffix('.json')}", flush=True)
+    if len(to_train) < len(jobs):
+        _write(results, rows, args, planned)
     for i, res in enumerate(pool.imap_unordered(_run, to_train), 1):
         if not any(same_run(res, r) for r in results):
             results.append(res)
         print(f"[{i}/{len(to_train)} {time.perf_counter() - t0:.0f}s] {res}", flush=True)
         _write(results, rows, args, planned)
-    _write(results, rows, args, planned)
 
 
 def _write(results: list[dict], rows: list[str], args: argparse.Namespace, planned: int) -> None:
