@@ -37,6 +37,18 @@ PAPER = {
 #: Table 2's search ranges for the learning rate and the hidden size, every pair.
 SEARCH = [(lr, hidden) for lr in TABLE2["lr"] for hidden in TABLE2["hidden"]]
 
+#: The rows that differ from a pooling row only in their node features (the graph construction) and take
+#: that row's searched pair instead of a search of their own: the paper searches Table 2's ranges for its
+#: model and the models it compares with (section 4.4), and a construction row is that model on other
+#: features, so the row compares constructions with the network and its training fixed (a search of its
+#: own would cost a GSAP search, 7 h of single-thread training on ``airsim``, per row).
+SEARCHED_AS = {"gsap semantic": "gsap", "gsap geometric": "gsap"}
+
+
+def search_row(row: str) -> str:
+    """The row whose searched runs choose ``row``'s pair: itself, or the pooling row of ``SEARCHED_AS``."""
+    return SEARCHED_AS.get(row, row)
+
 
 def fmt(values: list[float]) -> str:
     """A table cell of accuracies in [0, 1]: ``-`` for none, the one value, or mean +- std, in %."""
@@ -95,7 +107,8 @@ def same_run(a: dict, b: dict) -> bool:
 
 
 def best_pair(results: list[dict], row: str, budget: int) -> tuple[float, int]:
-    """The (lr, hidden) chosen from the row's searched seed-0 runs (of ``budget`` epochs) by the
+    """The (lr, hidden) chosen from the searched seed-0 runs (of ``budget`` epochs) of the row's
+    ``search_row`` (a construction row takes its pooling row's pair) by the
     one-standard-error rule: among the pairs whose best validation accuracy is within one standard error
     of the best pair's, the smallest hidden size, then the best accuracy; ties go to the pair listed first
     in ``SEARCH`` (the runs finish in any order).
@@ -104,10 +117,11 @@ def best_pair(results: list[dict], row: str, budget: int) -> tuple[float, int]:
     validation graphs, ``sqrt(p (1 - p) / n)``: pairs closer than that are not told apart by the validation
     set, and a larger network costs 2-4x the training time for every seed (``bench/table4_airsim.md``).
     """
-    runs = [x for x in results if x["name"] == row and x["seed"] == 0 and x["setting"] == "mixed"]
+    searched = search_row(row)
+    runs = [x for x in results if x["name"] == searched and x["seed"] == 0 and x["setting"] == "mixed"]
     runs = [x for x in runs if x["budget"] == budget]
     if not runs:
-        raise ValueError(f"no searched seed-0 run of {row!r} with a budget of {budget} epochs")
+        raise ValueError(f"no searched seed-0 run of {searched!r} with a budget of {budget} epochs")
     best = max(runs, key=lambda x: x["val_accuracy"])
     p = best["val_accuracy"]
     se = math.sqrt(p * (1.0 - p) / best["val_graphs"])
@@ -125,7 +139,8 @@ def searched_run(results: list[dict], row: str, pair: tuple[float, int], budget:
 def full_seed0(results: list[dict], row: str, pair: tuple[float, int], search_epochs: int, epochs: int) -> dict | None:
     """The row's searched seed-0 run of ``pair`` when it stands for the full run: the searched runs had
     a smaller budget (``search_epochs`` < ``epochs``) and it stopped early (the learning rate is constant,
-    so it is then the full run); else None."""
+    so it is then the full run); else None (always for a row of ``SEARCHED_AS``: the searched runs are
+    another row's)."""
     run = searched_run(results, row, pair, search_epochs) if search_epochs < epochs else None
     return run if run is not None and run["converged"] else None
 

@@ -35,9 +35,11 @@ early stopping (``--patience`` epochs without a better validation accuracy; a ru
 ``--epochs`` first is counted as not converged). ``--search-epochs N`` gives the searched runs a smaller
 budget of at most N epochs (same patience); the learning rate is constant, so such a run is the first N
 epochs of the full run of its pair and seed, and one that stopped early is that run, counted as the
-row's seed 0. The table then has the chosen pair, the converged runs and the paper's figure per row, and
-``OUT-figure8.png`` draws the training accuracy per epoch of every pooling (seed 0), as the paper's
-Figure 8:
+row's seed 0. The rows ``gsap semantic`` and ``gsap geometric`` differ from ``gsap`` only in their
+features: they take ``gsap``'s pair (``vpr.baselines.table4.SEARCHED_AS``, which says why), and ``gsap``
+is searched for them where it is not listed. The table then has the chosen pair, the converged runs and
+the paper's figure per row, and ``OUT-figure8.png`` draws the training accuracy per epoch of every
+pooling (seed 0), as the paper's Figure 8:
 
     .venv/bin/vpr-sim --preset airsim --out data/airsim
     .venv/bin/vpr-graphs data/airsim --out data/airsim-graphs.npz
@@ -69,6 +71,7 @@ from vpr.baselines.table4 import (
     recorded_run,
     same_configs,
     same_run,
+    search_row,
 )
 from vpr.runtime.readers.cli import comma_values
 
@@ -219,8 +222,13 @@ def main() -> None:
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     with mp.get_context("spawn").Pool(args.workers) as pool:
         if args.search:
-            planned = len(rows) * (len(SEARCH) + args.seeds - (args.search_epochs == args.epochs))
-            searched = [job(r, 0, "mixed", pair, search=True) for r in rows for pair in SEARCH]
+            # a construction row takes its pooling row's pair: that row is searched whether listed or not
+            search_rows = list(dict.fromkeys(search_row(r) for r in rows))
+            same_budget = args.search_epochs == args.epochs  # a searched run of the chosen pair is a seed 0
+            planned = len(search_rows) * len(SEARCH) + sum(
+                args.seeds - (same_budget and r in search_rows) for r in rows
+            )
+            searched = [job(r, 0, "mixed", pair, search=True) for r in search_rows for pair in SEARCH]
             _run_all(pool, searched, results, rows, args, planned)
             best = {r: best_pair(results, r, args.search_epochs) for r in rows}
             seeds = [job(r, s, "mixed", best[r]) for s in range(args.seeds) for r in rows]
@@ -308,7 +316,8 @@ def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace
     ]
     curves = {}
     for r in rows:
-        search = [x for x in results if x["name"] == r and x["seed"] == 0 and x["budget"] == args.search_epochs]
+        source = search_row(r)
+        search = [x for x in results if x["name"] == source and x["seed"] == 0 and x["budget"] == args.search_epochs]
         if not search:
             continue
         pair = best_pair(results, r, args.search_epochs)
@@ -317,7 +326,7 @@ def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace
         lines.append(
             f"| {r} | {pair[0]:g} | {pair[1]} | {len(runs)} | {sum(x['converged'] for x in runs)} "
             f"| {fmt([x['accuracy'] for x in runs])} | {PAPER.get(r, '-')} | {fmt([x['recall@1'] for x in runs])} "
-            f"| {len(search)} of {len(SEARCH)} |"
+            f"| {len(search)} of {len(SEARCH)}{f' (as {source})' if source != r else ''} |"
         )
     _save(args, lines, results)
     figure8 = {r: [100 * a for a in c] for r, c in curves.items() if r in POOLING_ROWS and c and c[0] is not None}

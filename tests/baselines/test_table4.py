@@ -52,6 +52,23 @@ def test_a_searched_run_that_stopped_early_is_the_rows_seed_0_and_one_cut_by_its
     assert full_seed0(cut, "gsap", a, 30, 100) is None and full_seed0(same, "gsap", a, 100, 100) is None
 
 
+def test_a_construction_row_takes_its_pooling_rows_pair_and_never_its_searched_run_as_seed_0():
+    a, b = SEARCH[0], SEARCH[1]
+    searched = [run(0, a, 30, 0.9, converged=True), run(0, b, 30, 0.8)]  # gsap's search; a stopped early
+    own = [run(s, a, 100, name="gsap semantic", accuracy=0.7) for s in (0, 1)]
+    assert best_pair(searched, "gsap semantic", 30) == best_pair(searched, "gsap", 30) == a
+    assert best_pair(searched + own, "gsap geometric", 30) == a  # no run of its own yet: gsap's choice
+    chosen = chosen_runs(searched + own, "gsap semantic", 30, 100)
+    assert [(x["name"], x["seed"], x["budget"]) for x in chosen] == [
+        ("gsap semantic", 0, 100),
+        ("gsap semantic", 1, 100),
+    ]
+    assert full_seed0(searched, "gsap semantic", a, 30, 100) is None  # gsap's stopped run is gsap's seed 0
+    assert [x["name"] for x in chosen_runs(searched + own, "gsap", 30, 100)] == ["gsap"]
+    with pytest.raises(ValueError, match="no searched seed-0 run of 'gsap'"):
+        best_pair(own, "gsap semantic", 30)  # a construction row's own runs choose nothing
+
+
 def test_runs_of_another_budget_are_other_runs_and_cells_read_as_percent():
     a = SEARCH[0]
     assert same_run(run(0, a, 30), run(0, a, 30, val=0.1))

@@ -7,31 +7,44 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
+
+import pytest
 
 from vpr.baselines.table4 import SEARCH, best_pair
 
+pytestmark = pytest.mark.xdist_group("table4_search")  # one worker makes the search both tests read
 
-def _call(bench_script, graphs, tmp_path) -> tuple[str, list[dict]]:
-    args = [str(graphs), "--search", "--rows", "max", "--seeds", "2", "--epochs", "2", "--search-epochs", "1"]
-    res = bench_script("table4", *args, "--workers", "2", "--out", str(tmp_path / "t4"), "--runs", str(tmp_path / "r"))
+
+def _call(bench_script, graphs, out: Path, rows: str = "max") -> tuple[str, list[dict]]:
+    args = [str(graphs), "--search", "--rows", rows, "--seeds", "2", "--epochs", "2", "--search-epochs", "1"]
+    res = bench_script("table4", *args, "--workers", "2", "--out", str(out / "t4"), "--runs", str(out / "r"))
     assert res.returncode == 0, res.stderr[-2000:]
-    return res.stdout, json.loads((tmp_path / "t4.json").read_text())
+    return res.stdout, json.loads((out / "t4.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def searched(bench_script, tiny_dense_graphs, tmp_path_factory) -> tuple[Path, str, list[dict]]:
+    """The search of the ``max`` row and its two seeds: the folder they are in, the output, the runs."""
+    out = tmp_path_factory.mktemp("table4")
+    return out, *_call(bench_script, tiny_dense_graphs, out)
 
 
 def test_the_search_chooses_a_pair_trains_its_seeds_and_is_read_again_when_its_checkpoints_are_gone(
-    bench_script, tiny_dense_graphs, tmp_path
+    bench_script, tiny_dense_graphs, searched, tmp_path
 ):
-    out, first = _call(bench_script, tiny_dense_graphs, tmp_path)
-    searched = [r for r in first if r["budget"] == 1]
-    assert sorted((r["lr"], r["hidden"]) for r in searched) == sorted(SEARCH) and {r["seed"] for r in searched} == {0}
+    done, _, first = searched
+    searched_runs = [r for r in first if r["budget"] == 1]
+    assert sorted((r["lr"], r["hidden"]) for r in searched_runs) == sorted(SEARCH)
+    assert {r["seed"] for r in searched_runs} == {0}
     pair = best_pair(first, "max", 1)
     seeds = [r for r in first if r["budget"] == 2]
     assert sorted(r["seed"] for r in seeds) == [0, 1] and all((r["lr"], r["hidden"]) == pair for r in seeds)
-    assert f"| max | {pair[0]:g} | {pair[1]} | 2 |" in (tmp_path / "t4.md").read_text()
-    assert (tmp_path / "t4-figure8.png").stat().st_size > 0
+    assert f"| max | {pair[0]:g} | {pair[1]} | 2 |" in (done / "t4.md").read_text()
+    assert (done / "t4-figure8.png").stat().st_size > 0
     assert not any(r["reused"] for r in first)
 
-    shutil.rmtree(tmp_path / "r")  # the checkpoints are gone: only the results file is left
+    shutil.copy(done / "t4.json", tmp_path / "t4.json")  # another machine: only the results file, no checkpoints
     out, again = _call(bench_script, tiny_dense_graphs, tmp_path)
     assert f"{len(SEARCH)} of {len(SEARCH)} runs read" in out and "2 of 2 runs read" in out
     assert not (tmp_path / "r").exists() and all(r["reused"] for r in again)  # nothing trained
@@ -39,3 +52,27 @@ def test_the_search_chooses_a_pair_trains_its_seeds_and_is_read_again_when_its_c
     assert sorted(json.dumps({k: r[k] for k in keep}) for r in again) == sorted(
         json.dumps({k: r[k] for k in keep}) for r in first
     )
+
+
+def test_a_construction_row_is_searched_as_gsap_and_trains_only_its_seeds(
+    bench_script, tiny_dense_graphs, searched, tmp_path
+):
+    _, _, first = searched
+    # gsap's search, recorded: max's searched runs as gsap ran them (the configs differ only in the pooling)
+    gsap = [
+        r | {"name": "gsap", "train_config": r["train_config"] | {"pooling": "gsap"}} for r in first if r["budget"] == 1
+    ]
+    (tmp_path / "t4.json").write_text(json.dumps(gsap))
+    out, runs = _call(bench_script, tiny_dense_graphs, tmp_path, rows="gsap semantic")
+    assert f"{len(SEARCH)} of {len(SEARCH)} runs read" in out and "0 of 2 runs read" in out
+    pair = best_pair(gsap, "gsap", 1)
+    own = sorted((r for r in runs if r["name"] == "gsap semantic"), key=lambda r: r["seed"])
+    assert [(r["seed"], r["budget"], r["lr"], r["hidden"], r["reused"]) for r in own] == [
+        (0, 2, *pair, False),
+        (1, 2, *pair, False),
+    ]
+    assert all(r["train_config"]["features"] == "semantic" for r in own)
+    assert {r["name"] for r in runs} == {"gsap", "gsap semantic"} and len(runs) == len(SEARCH) + 2
+    table = (tmp_path / "t4.md").read_text()
+    assert f"| gsap semantic | {pair[0]:g} | {pair[1]} | 2 |" in table
+    assert f"| {len(SEARCH)} of {len(SEARCH)} (as gsap) |" in table and "complete" in table
