@@ -24,7 +24,8 @@ with the compact 256-d embedding and with the paper's full descriptor x_gd. Two 
 thread each. A run already in ``OUT-runs/`` (``--runs``) with the same configuration is read, not trained
 again, and so is a run recorded in ``OUT.json`` with the same configuration and graphs (the graph file's
 arrays' digest): the committed results file resumes the table on a machine without the run folder
-(delete it to train every run again). Writes ``OUT.md`` and ``OUT.json`` after every run.
+(delete it to train every run again). Writes ``OUT.md`` and ``OUT.json`` after every run (the
+recorded runs of rows not asked for stay in it).
 
 The paper's own protocol (its section 5.1, AirSim: forward car camera and downward UAV camera, one
 condition, the mixed set cut 6:2:2, 10 seeds) with ``--search``: every row first trains seed 0 with
@@ -334,10 +335,12 @@ def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace
 
 
 def _save(args: argparse.Namespace, lines: list[str], results: list[dict]) -> None:
-    """The table as ``OUT.md`` and every run as ``OUT.json``."""
+    """The table as ``OUT.md`` and every run as ``OUT.json``: this call's runs and the recorded runs it did
+    not make again (other rows, other graphs), so that a call on some rows keeps the others' runs."""
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    args.out.with_suffix(".json").write_text(json.dumps(results, indent=2) + "\n")
+    kept = [r for r in args.recorded if not any(same_run(r, x) for x in results)]
+    args.out.with_suffix(".json").write_text(json.dumps(results + kept, indent=2) + "\n")
 
 
 #: The rows that differ only in their pooling (the paper's Figure 8).

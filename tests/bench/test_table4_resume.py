@@ -62,8 +62,9 @@ def test_a_construction_row_is_searched_as_gsap_and_trains_only_its_seeds(
     gsap = [
         r | {"name": "gsap", "train_config": r["train_config"] | {"pooling": "gsap"}} for r in first if r["budget"] == 1
     ]
-    (tmp_path / "t4.json").write_text(json.dumps(gsap))
+    (tmp_path / "t4.json").write_text(json.dumps(gsap + first))
     out, runs = _call(bench_script, tiny_dense_graphs, tmp_path, rows="gsap semantic")
+    assert [r for r in runs if r["name"] == "max"] == first  # another row's recorded runs stay in the file
     assert f"{len(SEARCH)} of {len(SEARCH)} runs read" in out and "0 of 2 runs read" in out
     pair = best_pair(gsap, "gsap", 1)
     own = sorted((r for r in runs if r["name"] == "gsap semantic"), key=lambda r: r["seed"])
@@ -72,7 +73,8 @@ def test_a_construction_row_is_searched_as_gsap_and_trains_only_its_seeds(
         (1, 2, *pair, False),
     ]
     assert all(r["train_config"]["features"] == "semantic" for r in own)
-    assert {r["name"] for r in runs} == {"gsap", "gsap semantic"} and len(runs) == len(SEARCH) + 2
+    assert sorted({r["name"] for r in runs}) == ["gsap", "gsap semantic", "max"]
+    assert len(runs) == len(SEARCH) + 2 + len(first)
     table = (tmp_path / "t4.md").read_text()
     assert f"| gsap semantic | {pair[0]:g} | {pair[1]} | 2 |" in table
     assert f"| {len(SEARCH)} of {len(SEARCH)} (as gsap) |" in table and "complete" in table
