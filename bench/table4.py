@@ -56,6 +56,7 @@ import multiprocessing as mp
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import NamedTuple
@@ -223,27 +224,43 @@ def main() -> None:
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     with mp.get_context("spawn").Pool(args.workers) as pool:
         if args.search:
-            # a construction row takes its pooling row's pair: that row is searched whether listed or not
-            search_rows = list(dict.fromkeys(search_row(r) for r in rows))
-            same_budget = args.search_epochs == args.epochs  # a searched run of the chosen pair is a seed 0
-            planned = len(search_rows) * len(SEARCH) + sum(
-                args.seeds - (same_budget and r in search_rows) for r in rows
-            )
-            searched = [job(r, 0, "mixed", pair, search=True) for r in search_rows for pair in SEARCH]
-            _run_all(pool, searched, results, rows, args, planned)
-            best = {r: best_pair(results, r, args.search_epochs) for r in rows}
-            seeds = [job(r, s, "mixed", best[r]) for s in range(args.seeds) for r in rows]
-            # a chosen pair's searched run that stopped early is its full run: it is the row's seed 0
-            full0 = {r: full_seed0(results, r, best[r], args.search_epochs, args.epochs) for r in rows}
-            seeds = [j for j in seeds if not (j.seed == 0 and full0[j.row] is not None)]
-            planned = len(results) + len(seeds)
-            _run_all(pool, seeds, results, rows, args, planned)
+            _search(pool, job, rows, results, args)
         else:
             # seed 0 and the open-set runs first, so that a table cut short still has every column
             jobs = [job(r, 0, "mixed") for r in rows] + [job(r, 0, "open-set") for r in rows]
             jobs += [job(r, s, "mixed") for s in range(1, args.seeds) for r in rows]
             _run_all(pool, jobs, results, rows, args, len(jobs))
     print(args.out.with_suffix(".md").read_text())
+
+
+def _search(pool: object, job: Callable[..., Job], rows: list[str], results: list[dict], args) -> None:
+    """The paper's protocol: each row's (or its ``search_row``'s) searched pairs, then its seeds at the chosen
+    pair; ``job(row, seed, setting, pair, search)`` makes a run's ``Job``."""
+    # a construction row takes its pooling row's pair: that row is searched whether listed or not
+    search_rows = list(dict.fromkeys(search_row(r) for r in rows))
+    same_budget = args.search_epochs == args.epochs  # a searched run of the chosen pair is a seed 0
+    planned = len(search_rows) * len(SEARCH) + sum(args.seeds - (same_budget and r in search_rows) for r in rows)
+    searched = [job(r, 0, "mixed", pair, search=True) for r in search_rows for pair in SEARCH]
+
+    def seed_jobs(chosen: list[str]) -> list[Job]:
+        best = {r: best_pair(results, r, args.search_epochs) for r in chosen}
+        seeds = [job(r, s, "mixed", best[r]) for s in range(args.seeds) for r in chosen]
+        # a chosen pair's searched run that stopped early is its full run: it is the row's seed 0
+        full0 = {r: full_seed0(results, r, best[r], args.search_epochs, args.epochs) for r in chosen}
+        return [j for j in seeds if not (j.seed == 0 and full0[j.row] is not None)]
+
+    # the rows whose search is recorded whole have their seeds read (or trained) before the other
+    # rows are searched, so that the table has them while the rest runs
+    done = {j.row for j in searched} - {
+        j.row for j in searched if recorded_run(args.recorded, *j.configs(), j.digest) is None
+    }
+    _run_all(pool, [j for j in searched if j.row in done], results, rows, args, planned)
+    ready = [r for r in rows if search_row(r) in done]
+    first = seed_jobs(ready) + [j for j in searched if j.row not in done]
+    _run_all(pool, first, results, rows, args, planned)
+    rest = seed_jobs([r for r in rows if r not in ready])
+    planned = len(results) + len(rest)
+    _run_all(pool, rest, results, rows, args, planned)
 
 
 def _exit_on_sigterm(signum: int, frame: object) -> None:
