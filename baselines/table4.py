@@ -118,8 +118,7 @@ def best_pair(results: list[dict], row: str, budget: int) -> tuple[float, int]:
     set, and a larger network costs 2-4x the training time for every seed (``bench/table4_airsim.md``).
     """
     searched = search_row(row)
-    runs = [x for x in results if x["name"] == searched and x["seed"] == 0 and x["setting"] == "mixed"]
-    runs = [x for x in runs if x["budget"] == budget]
+    runs = searched_runs(results, searched, budget)
     if not runs:
         raise ValueError(f"no searched seed-0 run of {searched!r} with a budget of {budget} epochs")
     best = max(runs, key=lambda x: x["val_accuracy"])
@@ -130,10 +129,16 @@ def best_pair(results: list[dict], row: str, budget: int) -> tuple[float, int]:
     return top["lr"], top["hidden"]
 
 
+def searched_runs(results: list[dict], row: str, budget: int) -> list[dict]:
+    """The runs named ``row`` that are searched pairs of ``budget`` epochs: seed 0, the mixed setting."""
+    return [
+        x for x in results if x["name"] == row and x["seed"] == 0 and x["setting"] == "mixed" and x["budget"] == budget
+    ]
+
+
 def searched_run(results: list[dict], row: str, pair: tuple[float, int], budget: int) -> dict | None:
     """The row's searched seed-0 run of ``pair`` on ``budget`` epochs, or None."""
-    match = (x for x in results if x["name"] == row and x["seed"] == 0 and x["setting"] == "mixed")
-    return next((x for x in match if (x["lr"], x["hidden"]) == pair and x["budget"] == budget), None)
+    return next((x for x in searched_runs(results, row, budget) if (x["lr"], x["hidden"]) == pair), None)
 
 
 def full_seed0(results: list[dict], row: str, pair: tuple[float, int], search_epochs: int, epochs: int) -> dict | None:

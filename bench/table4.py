@@ -74,6 +74,7 @@ from vpr.baselines.table4 import (
     same_configs,
     same_run,
     search_row,
+    searched_runs,
 )
 from vpr.runtime.readers.cli import comma_values
 
@@ -335,7 +336,7 @@ def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace
     curves = {}
     for r in rows:
         source = search_row(r)
-        search = [x for x in results if x["name"] == source and x["seed"] == 0 and x["budget"] == args.search_epochs]
+        search = searched_runs(results, source, args.search_epochs)
         if not search:
             continue
         pair = best_pair(results, r, args.search_epochs)
