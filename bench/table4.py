@@ -21,9 +21,9 @@ Columns: test accuracy mean +- std over the seeds; Recall@1 of test queries agai
 the largest GSAP node score s_i on the test graphs (seed 0); open-set Recall@1 (20% of the places
 held out of training, their other drives searched against their reference drive; one run, seed 0)
 with the compact 256-d embedding and with the paper's full descriptor x_gd. Two runs go at a time, one
-thread each. A run already in ``OUT-runs/`` (``--runs``) with the same configuration is read, not trained
-again, and so is a run recorded in ``OUT.json`` with the same configuration and graphs (the graph file's
-arrays' digest): the committed results file resumes the table on a machine without the run folder
+thread each. A run already in ``OUT-runs/`` (``--runs``) with the same configuration and graphs (the graph
+file's arrays' digest) is read, not trained again, and so is a run recorded in ``OUT.json`` with the same
+configuration and graphs: the committed results file resumes the table on a machine without the run folder
 (delete it to train every run again). Writes ``OUT.md`` and ``OUT.json`` after every run (the
 recorded runs of rows not asked for stay in it).
 
@@ -92,10 +92,18 @@ ROWS = {
 }
 
 
-def _reusable(ckpt: Path, cfg: object, split_cfg: object) -> dict | None:
-    """The checkpoint of a run already on disk with the same training and split configuration (runs are
-    seeded and reproducible, so it need not be trained again; ``same_configs``), or None."""
-    if not ckpt.is_file():
+#: Beside a run's checkpoint: the digest of the graphs it was trained on (a checkpoint has their
+#: configuration, not their values)
+RUN_GRAPHS = "graphs.json"
+
+
+def _reusable(run_dir: Path, cfg: object, split_cfg: object, digest: str) -> dict | None:
+    """The checkpoint of a run already in ``run_dir`` with the same training and split configuration,
+    trained on the graphs of ``digest`` (runs are seeded and reproducible, so it need not be trained
+    again; ``same_configs``), or None: a run of other graphs (another world in the same run folder)
+    is trained again, as is one without its graphs' digest."""
+    ckpt, graphs = run_dir / "checkpoint.pt", run_dir / RUN_GRAPHS
+    if not ckpt.is_file() or not graphs.is_file() or json.loads(graphs.read_text()).get("graphs") != digest:
         return None
     import torch
 
@@ -141,10 +149,11 @@ def _run(job: Job) -> dict:
     run_dir = Path(job.out) / f"{job.row.replace(' ', '-')}-{job.setting}{tag}-s{job.seed}"
     t0 = time.perf_counter()
     ckpt = run_dir / "checkpoint.pt"
-    saved = _reusable(ckpt, cfg, split_cfg)
+    saved = _reusable(run_dir, cfg, split_cfg, job.digest)
     reused = saved is not None
     if saved is None:
         ckpt = train(job.graphs, run_dir, cfg, split_cfg, progress=False)
+        (run_dir / RUN_GRAPHS).write_text(json.dumps({"graphs": job.digest, "file": job.graphs}) + "\n")
         saved = torch.load(ckpt, weights_only=False)
     m = saved["metrics"]
     history = json.loads((Path(ckpt).parent / "metrics.json").read_text())["history"]

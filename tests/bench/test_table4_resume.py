@@ -9,6 +9,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from vpr.baselines.table4 import SEARCH, best_pair
@@ -16,9 +17,10 @@ from vpr.baselines.table4 import SEARCH, best_pair
 pytestmark = pytest.mark.xdist_group("table4_search")  # one worker makes the search both tests read
 
 
-def _call(bench_script, graphs, out: Path, rows: str = "max") -> tuple[str, list[dict]]:
+def _call(bench_script, graphs, out: Path, rows: str = "max", runs: Path | None = None) -> tuple[str, list[dict]]:
     args = [str(graphs), "--search", "--rows", rows, "--seeds", "2", "--epochs", "2", "--search-epochs", "1"]
-    res = bench_script("table4", *args, "--workers", "2", "--out", str(out / "t4"), "--runs", str(out / "r"))
+    runs = runs or out / "r"
+    res = bench_script("table4", *args, "--workers", "2", "--out", str(out / "t4"), "--runs", str(runs))
     assert res.returncode == 0, res.stderr[-2000:]
     return res.stdout, json.loads((out / "t4.json").read_text())
 
@@ -78,3 +80,22 @@ def test_a_construction_row_is_searched_as_gsap_and_trains_only_its_seeds(
     table = (tmp_path / "t4.md").read_text()
     assert f"| gsap semantic | {pair[0]:g} | {pair[1]} | 2 |" in table
     assert f"| {len(SEARCH)} of {len(SEARCH)} (as gsap) |" in table and "complete" in table
+
+
+def test_a_run_folder_is_read_again_only_for_the_graphs_its_runs_were_trained_on(
+    bench_script, tiny_dense_graphs, searched, tmp_path
+):
+    done, _, first = searched
+    runs = tmp_path / "r"
+    shutil.copytree(done / "r", runs)
+    other = tmp_path / "other.npz"  # the same layout and configuration, other values: another world
+    with np.load(tiny_dense_graphs) as npz:
+        arrays = {name: npz[name] for name in npz.files}
+    arrays["features"][:, -1] += 0.01
+    np.savez(other, **arrays)
+    out, trained = _call(bench_script, other, tmp_path / "a", runs=runs)
+    assert f"0 of {len(SEARCH)} runs read" in out  # nothing recorded in a new results file
+    assert not any(r["reused"] for r in trained)  # the folder's checkpoints are of the other graphs
+    assert {r["graphs"] for r in trained}.isdisjoint({r["graphs"] for r in first})
+    _, again = _call(bench_script, other, tmp_path / "b", runs=runs)  # its own runs, now in the folder
+    assert len(again) == len(trained) and all(r["reused"] for r in again)
