@@ -24,8 +24,9 @@ with the compact 256-d embedding and with the paper's full descriptor x_gd. Two 
 thread each. A run already in ``OUT-runs/`` (``--runs``) with the same configuration and graphs (the graph
 file's arrays' digest) is read, not trained again, and so is a run recorded in ``OUT.json`` with the same
 configuration and graphs: the committed results file resumes the table on a machine without the run folder
-(delete it to train every run again). Writes ``OUT.md`` and ``OUT.json`` after every run (the
-recorded runs of rows not asked for stay in it).
+(delete it to train every run again). A run stopped half-way (the table killed) goes on from its last
+finished epoch on the next call, from the training state in its run folder (``vpr.models.train``).
+Writes ``OUT.md`` and ``OUT.json`` after every run (the recorded runs of rows not asked for stay in it).
 
 The paper's own protocol (its section 5.1, AirSim: forward car camera and downward UAV camera, one
 condition, the mixed set cut 6:2:2, 10 seeds) with ``--search``: every row first trains seed 0 with

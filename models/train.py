@@ -7,11 +7,18 @@ compact embedding (normalised softmax over place proxies), early stopping on val
 ``train(...)`` returns the checkpoint it wrote (``OUT/checkpoint.pt``): weights, model and graph
 configs, the feature layout and normalisation (the graph config), kmax, the class table, the class ->
 place mapping and the code version. ``OUT/metrics.json`` and ``OUT/curves.png`` hold the figures.
+
+An interrupted run goes on where it stopped: while it trains, ``OUT/training-state.pt`` holds the state
+after its last finished epoch (weights, optimiser, best epoch so far, random generators), and the same
+command with the same graphs continues from it, to the same result as a run never interrupted; the file
+goes once the checkpoint is written. A state of other options or other graphs is not read (the run
+starts afresh and replaces it).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import sys
@@ -279,14 +286,14 @@ def train(
     net = GraphVPRNet(mcfg)
     if cfg.init:
         _start_from(net, Path(cfg.init), data)
+    history, best_epoch = fit(net, sets, cfg, data.names, progress, state=out / TRAINING_STATE)
     t0 = time.perf_counter()
-    history, best_epoch = fit(net, sets, cfg, data.names, progress)
     metrics = evaluate(net, sets, data)
     epochs = [h for h in history if "epoch" in h]
     metrics |= {
         "best_epoch": best_epoch,
         "epochs_run": len(epochs),
-        "seconds": time.perf_counter() - t0,
+        "seconds": history[-1]["seconds"] + time.perf_counter() - t0,  # training (any earlier part too) and the test
         "chance": 1.0 / mcfg.num_classes,
         "sizes": {k: len(v) for k, v in sets.items()},
     }
@@ -311,6 +318,7 @@ def train(
     path = save_checkpoint(ckpt, out / "checkpoint.pt")
     (out / "metrics.json").write_text(json.dumps({"metrics": metrics, "history": history}, indent=2) + "\n")
     _plot_curves(epochs, out / "curves.png")
+    (out / TRAINING_STATE).unlink(missing_ok=True)  # the run is done: nothing to resume
     return path
 
 
@@ -342,72 +350,177 @@ def _initial_proxies(net: GraphVPRNet, train: PaddedSet, cfg: TrainConfig) -> to
     return F.normalize(sums, dim=-1)
 
 
+#: Beside a run's checkpoint while it trains: the state after its last finished epoch (``fit``'s ``state``)
+TRAINING_STATE = "training-state.pt"
+
+
+def _sets_digest(sets: dict[str, PaddedSet]) -> str:
+    """A digest of the padded sets' arrays (what training reads): a training state is of these graphs."""
+    digest = hashlib.blake2b(digest_size=16)
+    for name in sorted(sets):
+        for a in (sets[name].features, sets[name].mask, sets[name].adjacency, sets[name].target):
+            digest.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+            digest.update(np.ascontiguousarray(a).data)
+    return digest.hexdigest()
+
+
+def _read_state(path: Path, key: dict) -> dict | None:
+    """The training state at ``path`` if it is of the run ``key`` describes, else None (with a line on
+    stderr saying why it is not read)."""
+    if not path.is_file():
+        return None
+    try:
+        saved = read_checkpoint(path)
+    except ValueError as exc:
+        print(f"not resuming: {exc}", file=sys.stderr)
+        return None
+    if saved.get("key") != key:
+        print(f"not resuming from {path}: it is of other options or other graphs", file=sys.stderr)
+        return None
+    print(f"resuming from {path} after epoch {len(saved['history']) - 1}", file=sys.stderr)
+    return saved
+
+
+@dataclass
+class _Run:
+    """What ``fit`` carries from epoch to epoch: the network, its optimiser and the metric loss's proxies,
+    the random generators of the batches (``rng``) and of the augmentation (``gen``), the history and the
+    best epoch so far; all of it is what an interrupted run writes (``doc``) and a resumed one reads again
+    (``restore``), with the global torch generator (dropout)."""
+
+    net: GraphVPRNet
+    opt: torch.optim.Optimizer
+    proxies: torch.nn.Parameter
+    rng: np.random.Generator
+    gen: torch.Generator
+    recent: deque[dict[str, torch.Tensor]]  # the last epochs' weights, for averaging (swa_epochs)
+    history: list[dict[str, float]] = field(default_factory=list)
+    best: float = -1.0
+    best_state: dict[str, torch.Tensor] | None = None
+    best_epoch: int = 0
+    before: float = 0.0  # seconds of training in the processes before this one
+
+    def doc(self, key: dict, seconds: float) -> dict:
+        """The state after an epoch, as a dict of tensors and plain values (``read_checkpoint`` reads it)."""
+        return {
+            "key": key,
+            "net": self.net.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "proxies": self.proxies.detach(),
+            "rng": self.rng.bit_generator.state,
+            "generator": self.gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "recent": list(self.recent),
+            "history": self.history,
+            "best": self.best,
+            "best_state": self.best_state,
+            "best_epoch": self.best_epoch,
+            "seconds": seconds,
+        }
+
+    def restore(self, saved: dict) -> None:
+        """Go on from a state ``doc`` wrote."""
+        self.net.load_state_dict(saved["net"])
+        self.opt.load_state_dict(saved["optimizer"])
+        with torch.no_grad():
+            self.proxies.copy_(saved["proxies"])
+        self.rng.bit_generator.state = saved["rng"]
+        self.gen.set_state(saved["generator"])
+        torch.set_rng_state(saved["torch_rng"])
+        self.recent.extend(saved["recent"])
+        self.history, self.best, self.best_state = saved["history"], saved["best"], saved["best_state"]
+        self.best_epoch, self.before = saved["best_epoch"], saved["seconds"]
+
+    def train_epoch(
+        self, data: PaddedSet, cfg: TrainConfig, metric: list[int], turn: TurnColumns
+    ) -> tuple[float, float]:
+        """One pass over the training set's batches: the mean loss and the accuracy of the augmented
+        batches (in training mode)."""
+        self.net.train()
+        total, count, correct = 0.0, 0, 0
+        for x, m, a, y in batches(data, cfg.batch_size, self.rng, cfg.bucket):
+            if len(y) < 2:  # BatchNorm needs two graphs' worth of statistics
+                continue
+            emb, logp = self.net(*augment(x, m, a, cfg, metric, self.gen, turn))
+            loss = F.nll_loss(logp, y)
+            if cfg.metric_weight > 0:
+                cos = emb @ F.normalize(self.proxies, dim=-1).T
+                loss = loss + cfg.metric_weight * F.cross_entropy(cfg.metric_scale * cos, y)
+            self.opt.zero_grad()
+            loss.backward()
+            self.opt.step()
+            total += float(loss.detach()) * len(y)
+            count += len(y)
+            correct += int((logp.detach().argmax(1) == y).sum())
+        return total / max(count, 1), correct / max(count, 1)
+
+
 def fit(
-    net: GraphVPRNet, sets: dict[str, PaddedSet], cfg: TrainConfig, names: list[str], progress: bool = True
+    net: GraphVPRNet,
+    sets: dict[str, PaddedSet],
+    cfg: TrainConfig,
+    names: list[str],
+    progress: bool = True,
+    state: Path | None = None,
 ) -> tuple[list[dict[str, float]], int]:
     """Train ``net`` on ``sets["train"]`` (feature columns ``names``) until validation accuracy has not
     improved for ``cfg.patience`` epochs, and leave it with the weights of its best epoch, or with
     ``cfg.swa_epochs`` the mean of the last epochs' (``models/swa.py``). Returns the history (loss,
-    training and validation accuracy per epoch; with averaging a last entry ``{"swa_epochs": n,
-    "val_accuracy": ...}`` for the averaged weights) and the best epoch."""
-    rng = np.random.default_rng(cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed)
+    training and validation accuracy per epoch, and ``seconds`` of training so far at its end; with
+    averaging a last entry ``{"swa_epochs": n, "val_accuracy": ..., "seconds": ...}`` for the averaged
+    weights) and the best epoch.
+
+    With ``state``, the state after each epoch that does not stop the run is written there, and a state
+    already there of the same network, options and sets is gone on from: the same result as a run not
+    interrupted (the random generators are restored with the weights), ``seconds`` counting the earlier
+    time too."""
+    t0 = time.perf_counter()
     metric = [i for i, n in enumerate(names) if n in METRIC_COLUMNS]
     turn = TurnColumns.of(names)
     proxies = torch.nn.Parameter(_initial_proxies(net, sets["train"], cfg))
     # fused: one kernel for every tensor's update (the default on a CPU loops over the ~60 tensors, and
     # took a third of a GSAP step; bench/training_speed.md)
     opt = torch.optim.Adam([*net.parameters(), proxies], lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
-    history: list[dict[str, float]] = []
-    best, best_state, best_epoch = -1.0, None, 0
     recent: deque[dict[str, torch.Tensor]] = deque(maxlen=max(cfg.swa_epochs, 1))
-    bar = tqdm(range(cfg.epochs), desc="training", unit="epoch", disable=not progress)
+    run = _Run(net, opt, proxies, np.random.default_rng(cfg.seed), torch.Generator().manual_seed(cfg.seed), recent)
+    key = {"train_config": asdict(cfg), "model": net.config.to_json(), "names": list(names), "sets": _sets_digest(sets)}
+    saved = _read_state(state, key) if state is not None else None
+    if saved is not None:
+        run.restore(saved)
+    history, start = run.history, len(run.history)
+    bar = tqdm(
+        range(start, cfg.epochs), initial=start, total=cfg.epochs, desc="training", unit="epoch", disable=not progress
+    )
     for epoch in bar:
-        net.train()
-        total, count, correct = 0.0, 0, 0
-        for x, m, a, y in batches(sets["train"], cfg.batch_size, rng, cfg.bucket):
-            if len(y) < 2:  # BatchNorm needs two graphs' worth of statistics
-                continue
-            emb, logp = net(*augment(x, m, a, cfg, metric, gen, turn))
-            loss = F.nll_loss(logp, y)
-            if cfg.metric_weight > 0:
-                cos = emb @ F.normalize(proxies, dim=-1).T
-                loss = loss + cfg.metric_weight * F.cross_entropy(cfg.metric_scale * cos, y)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * len(y)
-            count += len(y)
-            correct += int((logp.detach().argmax(1) == y).sum())
+        loss, train_acc = run.train_epoch(sets["train"], cfg, metric, turn)
         val_acc = _accuracy(net, sets["val"])
-        history.append(
-            {
-                "epoch": epoch,
-                "loss": total / max(count, 1),
-                "train_accuracy": correct / max(count, 1),  # of the augmented batches, in training mode
-                "val_accuracy": val_acc,
-            }
-        )
-        bar.set_postfix(loss=f"{total / max(count, 1):.3f}", val=f"{val_acc:.3f}")
+        # train_accuracy: of the augmented batches, in training mode
+        record = {"epoch": epoch, "loss": loss, "train_accuracy": train_acc, "val_accuracy": val_acc}
+        history.append(record | {"seconds": run.before + time.perf_counter() - t0})
+        bar.set_postfix(loss=f"{loss:.3f}", val=f"{val_acc:.3f}")
         if cfg.swa_epochs:
             recent.append({k: v.detach().clone() for k, v in net.state_dict().items()})
-        if val_acc > best:
-            best, best_epoch = val_acc, epoch
-            best_state = {k: v.clone() for k, v in net.state_dict().items()}
-        elif epoch - best_epoch >= cfg.patience:
+        if val_acc > run.best:
+            run.best, run.best_epoch = val_acc, epoch
+            run.best_state = {k: v.clone() for k, v in net.state_dict().items()}
+        elif epoch - run.best_epoch >= cfg.patience:
             break
+        if state is not None:  # an epoch that does not stop the run: where a resumed one goes on
+            save_checkpoint(run.doc(key, run.before + time.perf_counter() - t0), state)
     bar.close()
     if cfg.swa_epochs:
         net.load_state_dict(average_states(list(recent)))
         # the statistics of the batches as training saw them (augmented), as a run's own running ones are
-        train_batches = batches(sets["train"], cfg.batch_size, rng, cfg.bucket)
-        recompute_batchnorm(net, (augment(x, m, a, cfg, metric, gen, turn) for x, m, a, _ in train_batches))
+        train_batches = batches(sets["train"], cfg.batch_size, run.rng, cfg.bucket)
+        recompute_batchnorm(net, (augment(x, m, a, cfg, metric, run.gen, turn) for x, m, a, _ in train_batches))
         val_acc = _accuracy(net, sets["val"])
-        history.append({"swa_epochs": len(recent), "val_accuracy": val_acc})
-        return history, best_epoch
-    assert best_state is not None
-    net.load_state_dict(best_state)
-    return history, best_epoch
+        history.append(
+            {"swa_epochs": len(recent), "val_accuracy": val_acc, "seconds": run.before + time.perf_counter() - t0}
+        )
+        return history, run.best_epoch
+    assert run.best_state is not None
+    net.load_state_dict(run.best_state)
+    return history, run.best_epoch
 
 
 def _accuracy(net: GraphVPRNet, data: PaddedSet) -> float:

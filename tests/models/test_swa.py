@@ -79,7 +79,8 @@ def test_a_run_with_weight_averaging_keeps_the_averaged_weights(tiny_dense_graph
     m = swa["metrics"]
     assert m["swa_epochs"] == 3 and m["epochs_run"] == 4
     history = json.loads((tmp_path / "swa" / "metrics.json").read_text())["history"]
-    assert history[-1] == {"swa_epochs": 3, "val_accuracy": m["swa_val_accuracy"]}
+    assert history[-1] == {"swa_epochs": 3, "val_accuracy": m["swa_val_accuracy"], "seconds": history[-1]["seconds"]}
+    assert history[-1]["seconds"] > history[-2]["seconds"]  # training's time so far, the averaging's included
     assert "swa_epochs" not in plain["metrics"]
     # the same batches up to the end, so the difference is the averaging of the last three epochs
     assert not torch.allclose(swa["state_dict"]["embed.weight"], plain["state_dict"]["embed.weight"])

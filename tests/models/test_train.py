@@ -1,14 +1,18 @@
 from __future__ import annotations
 
 import json
+import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 from torch.nn import functional as F
 
+from vpr.models import train as train_module
+from vpr.models.checkpoint import read_checkpoint
 from vpr.models.data import SplitConfig, split
-from vpr.models.train import TrainConfig, augment, main, train
+from vpr.models.train import TRAINING_STATE, TrainConfig, augment, main, train
 from vpr.runtime.graph_dataset import GraphDataset
 
 FAST = TrainConfig(kmax=50, hidden=64, epochs=40, patience=10)
@@ -46,6 +50,54 @@ def test_runs_are_reproducible(tiny_dense_graphs, tmp_path):
     b = torch.load(train(tiny_dense_graphs, tmp_path / "b", cfg, progress=False), weights_only=True)
     for k, v in a["state_dict"].items():
         torch.testing.assert_close(v, b["state_dict"][k])
+
+
+def test_an_interrupted_run_goes_on_from_its_last_epoch_to_the_result_of_one_never_interrupted(
+    tiny_dense_graphs, tmp_path, monkeypatch, capsys
+):
+    # GSAP with augmentation and dropout: every random generator the resumed run must restore is drawn from
+    cfg = TrainConfig(kmax=50, hidden=32, gru_size=8, embedding_dim=32, epochs=4, patience=4, node_drop=0.1)
+    cfg = replace(cfg, scale_jitter=0.05)
+    whole = read_checkpoint(train(tiny_dense_graphs, tmp_path / "whole", cfg, progress=False))
+    assert not (tmp_path / "whole" / TRAINING_STATE).exists()  # a finished run leaves nothing to resume
+
+    validate = train_module._accuracy
+    calls = []
+
+    def killed_in_epoch_2(net, data):  # the third validation pass: epochs 0 and 1 are done
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return validate(net, data)
+
+    monkeypatch.setattr(train_module, "_accuracy", killed_in_epoch_2)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny_dense_graphs, tmp_path / "cut", cfg, progress=False)
+    monkeypatch.setattr(train_module, "_accuracy", validate)
+    state = tmp_path / "cut" / TRAINING_STATE
+    assert not (tmp_path / "cut" / "checkpoint.pt").exists()
+    earlier = read_checkpoint(state)["history"]
+    assert [h["epoch"] for h in earlier] == [0, 1]
+
+    (tmp_path / "other").mkdir()  # a state of other options is not gone on from
+    shutil.copy(state, tmp_path / "other" / TRAINING_STATE)
+    capsys.readouterr()
+    other = read_checkpoint(train(tiny_dense_graphs, tmp_path / "other", replace(cfg, epochs=1), progress=False))
+    assert "not resuming" in capsys.readouterr().err and other["metrics"]["epochs_run"] == 1
+
+    resumed = read_checkpoint(train(tiny_dense_graphs, tmp_path / "cut", cfg, progress=False))
+    assert "after epoch 1" in capsys.readouterr().err and not state.exists()
+    for k, v in whole["state_dict"].items():
+        torch.testing.assert_close(resumed["state_dict"][k], v, rtol=0, atol=0)
+    whole_history, cut_history = (
+        json.loads((tmp_path / r / "metrics.json").read_text())["history"] for r in ("whole", "cut")
+    )
+    assert [{k: v for k, v in h.items() if k != "seconds"} for h in cut_history] == [
+        {k: v for k, v in h.items() if k != "seconds"} for h in whole_history
+    ]
+    # the seconds of training count the interrupted process's: cumulative over the epochs of both
+    assert cut_history[:2] == earlier and cut_history[2]["seconds"] > earlier[1]["seconds"]
+    assert resumed["metrics"]["test_accuracy"] == whole["metrics"]["test_accuracy"]
 
 
 def test_splits_have_no_geographic_overlap(tiny_dense_graphs):
