@@ -1,5 +1,5 @@
 """Which runs of ``bench/table4.py`` count where (its docstring has the protocol): the paper's figures,
-the searched pairs, the chosen pair of a row and the runs that are its seeds, and the table's cells.
+the searched pairs, the chosen pair of a row and the runs that are its seeds, and the table's rows.
 
 A run is the dict ``bench/table4.py`` writes per training run: ``name`` (the row), ``seed``, ``setting``,
 ``lr``, ``hidden``, ``budget`` (its epoch limit), ``converged`` (stopped by early stopping before the
@@ -159,3 +159,20 @@ def chosen_runs(results: list[dict], row: str, search_epochs: int, epochs: int) 
     if first is not None and not any(x["seed"] == 0 for x in runs):
         runs.append(first)
     return sorted(runs, key=lambda x: x["seed"])
+
+
+def search_table_row(results: list[dict], row: str, search_epochs: int, epochs: int) -> str:
+    """The row's line in the table of the paper's protocol: the chosen pair, its seeds and how many
+    converged, test accuracy and Recall@1 (``fmt``), the paper's figure and how much of the search is
+    in. Until every pair of the search is in, the pair is not chosen (the best so far could still lose
+    to a pair not yet run) and the row has no seeds: ``-``."""
+    source, paper = search_row(row), PAPER.get(row, "-")
+    search = searched_runs(results, source, search_epochs)
+    done = f"{len(search)} of {len(SEARCH)}{f' (as {source})' if source != row else ''}"
+    if len(search) < len(SEARCH):
+        return f"| {row} | - | - | 0 | 0 | - | {paper} | - | {done} |"
+    lr, hidden = best_pair(results, row, search_epochs)
+    runs = chosen_runs(results, row, search_epochs, epochs)
+    converged = sum(x["converged"] for x in runs)
+    accuracy, recall = fmt([x["accuracy"] for x in runs]), fmt([x["recall@1"] for x in runs])
+    return f"| {row} | {lr:g} | {hidden} | {len(runs)} | {converged} | {accuracy} | {paper} | {recall} | {done} |"

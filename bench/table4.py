@@ -64,7 +64,6 @@ from typing import NamedTuple
 
 from vpr.baselines.report import plot_per_epoch
 from vpr.baselines.table4 import (
-    PAPER,
     SEARCH,
     best_pair,
     chosen_runs,
@@ -75,6 +74,7 @@ from vpr.baselines.table4 import (
     same_configs,
     same_run,
     search_row,
+    search_table_row,
     searched_runs,
 )
 from vpr.runtime.readers.cli import comma_values
@@ -345,18 +345,13 @@ def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace
     ]
     curves = {}
     for r in rows:
-        source = search_row(r)
-        search = searched_runs(results, source, args.search_epochs)
+        search = searched_runs(results, search_row(r), args.search_epochs)
         if not search:
             continue
-        pair = best_pair(results, r, args.search_epochs)
-        runs = chosen_runs(results, r, args.search_epochs, args.epochs)
-        curves[r] = runs[0]["train_accuracy"] if runs and runs[0]["seed"] == 0 else None
-        lines.append(
-            f"| {r} | {pair[0]:g} | {pair[1]} | {len(runs)} | {sum(x['converged'] for x in runs)} "
-            f"| {fmt([x['accuracy'] for x in runs])} | {PAPER.get(r, '-')} | {fmt([x['recall@1'] for x in runs])} "
-            f"| {len(search)} of {len(SEARCH)}{f' (as {source})' if source != r else ''} |"
-        )
+        lines.append(search_table_row(results, r, args.search_epochs, args.epochs))
+        if len(search) == len(SEARCH):  # the pair is chosen: Figure 8 draws its seed 0
+            runs = chosen_runs(results, r, args.search_epochs, args.epochs)
+            curves[r] = runs[0]["train_accuracy"] if runs and runs[0]["seed"] == 0 else None
     _save(args, lines, results)
     figure8 = {r: [100 * a for a in c] for r, c in curves.items() if r in POOLING_ROWS and c and c[0] is not None}
     plot_per_epoch(figure8, args.out.parent / f"{args.out.name}-figure8.png", "training accuracy %")

@@ -5,7 +5,16 @@ from __future__ import annotations
 
 import pytest
 
-from vpr.baselines.table4 import SEARCH, best_pair, chosen_runs, fmt, full_seed0, same_config, same_run
+from vpr.baselines.table4 import (
+    SEARCH,
+    best_pair,
+    chosen_runs,
+    fmt,
+    full_seed0,
+    same_config,
+    same_run,
+    search_table_row,
+)
 
 
 def run(seed: int, pair: tuple[float, int], budget: int, val: float = 0.5, converged: bool = True, **kw) -> dict:
@@ -127,3 +136,17 @@ def test_a_recorded_run_is_found_by_its_configs_and_graphs_as_json_reads_them_ba
     assert recorded_run(results, replace(cfg, hidden=256), split, "abc") is None
     assert recorded_run(results, cfg, replace(split, test_cameras=("down",)), "abc") is None
     assert recorded_run(results[:1], TrainConfig(seed=1, lr=1e-4, epochs=20), SplitConfig(seed=1), "abc") is None
+
+
+def test_a_row_has_no_pair_and_no_seeds_until_its_whole_search_is_in():
+    best, rest = SEARCH[0], SEARCH[1:]
+    # the best pair so far, and a seed at it (the pair is chosen by the runs in, so a table drawn
+    # mid-search must not show it as chosen)
+    part = [run(0, best, 20, 0.9), run(1, best, 100, **{"recall@1": 0.95})]
+    line = search_table_row(part, "gsap", 20, 100)
+    assert line == f"| gsap | - | - | 0 | 0 | - | 93.575 | - | 1 of {len(SEARCH)} |"
+    whole = [run(0, best, 20, 0.9, converged=True, **{"recall@1": 0.9})] + [run(0, p, 20, 0.5) for p in rest]
+    whole += [run(s, best, 100, accuracy=a, **{"recall@1": 0.95}) for s, a in ((1, 0.92), (2, 0.94))]
+    line = search_table_row(whole, "gsap", 20, 100)  # seed 0 is the searched run that stopped early
+    assert line == f"| gsap | {best[0]:g} | {best[1]} | 3 | 3 | 92.0 +- 2.0 | 93.575 | 93.3 +- 2.9 | 12 of 12 |"
+    assert search_table_row(part, "gsap semantic", 20, 100).endswith(f"| 1 of {len(SEARCH)} (as gsap) |")
