@@ -11,7 +11,6 @@ trained again on another machine (``recorded_run``).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import statistics
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from vpr.models.train import TABLE2
+from vpr.runtime.files import arrays_digest
 
 #: The paper's Table 4 (AirSim test accuracy %, mean of 10 seeds): GDP, GMP, GAP are global add, max and
 #: average pooling; "semantic and geometric based" is GSAP with the full features.
@@ -76,15 +76,11 @@ def _plain(doc: dict) -> object:
 
 
 def dataset_digest(path: Path) -> str:
-    """A digest of a graph file's arrays (names, dtypes, shapes and values): the same graphs give the same
-    digest however the file was written (an ``.npz`` holds its write time, so the bytes differ)."""
-    digest = hashlib.sha256()
+    """A digest of a graph file's arrays (names, dtypes, shapes and values; ``arrays_digest``): the same
+    graphs give the same digest however the file was written (an ``.npz`` holds its write time, so the
+    bytes differ)."""
     with np.load(path, allow_pickle=False) as npz:
-        for name in sorted(npz.files):
-            a = np.ascontiguousarray(npz[name])
-            digest.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
-            digest.update(a.tobytes())
-    return digest.hexdigest()[:16]
+        return arrays_digest((name, npz[name]) for name in sorted(npz.files))
 
 
 def recorded_run(results: list[dict], cfg: object, split_cfg: object, graphs: str) -> dict | None:
@@ -136,6 +132,12 @@ def searched_runs(results: list[dict], row: str, budget: int) -> list[dict]:
     ]
 
 
+def search_done(results: list[dict], row: str, budget: int) -> bool:
+    """Whether every pair of the row's search (its ``search_row``'s) is in: only then is its pair chosen
+    (the best so far could still lose to a pair not yet run)."""
+    return len(searched_runs(results, search_row(row), budget)) == len(SEARCH)
+
+
 def searched_run(results: list[dict], row: str, pair: tuple[float, int], budget: int) -> dict | None:
     """The row's searched seed-0 run of ``pair`` on ``budget`` epochs, or None."""
     return next((x for x in searched_runs(results, row, budget) if (x["lr"], x["hidden"]) == pair), None)
@@ -164,12 +166,11 @@ def chosen_runs(results: list[dict], row: str, search_epochs: int, epochs: int) 
 def search_table_row(results: list[dict], row: str, search_epochs: int, epochs: int) -> str:
     """The row's line in the table of the paper's protocol: the chosen pair, its seeds and how many
     converged, test accuracy and Recall@1 (``fmt``), the paper's figure and how much of the search is
-    in. Until every pair of the search is in, the pair is not chosen (the best so far could still lose
-    to a pair not yet run) and the row has no seeds: ``-``."""
+    in. Until the search is done (``search_done``) the row has no pair and no seeds: ``-``."""
     source, paper = search_row(row), PAPER.get(row, "-")
     search = searched_runs(results, source, search_epochs)
     done = f"{len(search)} of {len(SEARCH)}{f' (as {source})' if source != row else ''}"
-    if len(search) < len(SEARCH):
+    if not search_done(results, row, search_epochs):
         return f"| {row} | - | - | 0 | 0 | - | {paper} | - | {done} |"
     lr, hidden = best_pair(results, row, search_epochs)
     runs = chosen_runs(results, row, search_epochs, epochs)

@@ -73,6 +73,7 @@ from vpr.baselines.table4 import (
     recorded_run,
     same_configs,
     same_run,
+    search_done,
     search_row,
     search_table_row,
     searched_runs,
@@ -345,11 +346,10 @@ def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace
     ]
     curves = {}
     for r in rows:
-        search = searched_runs(results, search_row(r), args.search_epochs)
-        if not search:
+        if not searched_runs(results, search_row(r), args.search_epochs):
             continue
         lines.append(search_table_row(results, r, args.search_epochs, args.epochs))
-        if len(search) == len(SEARCH):  # the pair is chosen: Figure 8 draws its seed 0
+        if search_done(results, r, args.search_epochs):  # the pair is chosen: Figure 8 draws its seed 0
             runs = chosen_runs(results, r, args.search_epochs, args.epochs)
             curves[r] = runs[0]["train_accuracy"] if runs and runs[0]["seed"] == 0 else None
     _save(args, lines, results)

@@ -18,7 +18,6 @@ starts afresh and replaces it).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import sys
@@ -43,6 +42,7 @@ from vpr.models.swa import average_states, recompute_batchnorm
 from vpr.models.turn import TurnColumns, turn_graphs
 from vpr.runtime import code_version
 from vpr.runtime.classes import class_table_json
+from vpr.runtime.files import arrays_digest
 from vpr.runtime.graph import FEATURE_SETS
 from vpr.runtime.graph_dataset import GraphDataset, GraphFiles, graph_files
 from vpr.runtime.metrics import recall_at_k
@@ -356,12 +356,8 @@ TRAINING_STATE = "training-state.pt"
 
 def _sets_digest(sets: dict[str, PaddedSet]) -> str:
     """A digest of the padded sets' arrays (what training reads): a training state is of these graphs."""
-    digest = hashlib.blake2b(digest_size=16)
-    for name in sorted(sets):
-        for a in (sets[name].features, sets[name].mask, sets[name].adjacency, sets[name].target):
-            digest.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
-            digest.update(np.ascontiguousarray(a).data)
-    return digest.hexdigest()
+    fields = ("features", "mask", "adjacency", "target")
+    return arrays_digest((f"{name}.{f}", getattr(sets[name], f)) for name in sorted(sets) for f in fields)
 
 
 def _read_state(path: Path, key: dict) -> dict | None:
@@ -481,12 +477,13 @@ def fit(
     # fused: one kernel for every tensor's update (the default on a CPU loops over the ~60 tensors, and
     # took a third of a GSAP step; bench/training_speed.md)
     opt = torch.optim.Adam([*net.parameters(), proxies], lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
-    recent: deque[dict[str, torch.Tensor]] = deque(maxlen=max(cfg.swa_epochs, 1))
-    run = _Run(net, opt, proxies, np.random.default_rng(cfg.seed), torch.Generator().manual_seed(cfg.seed), recent)
-    key = {"train_config": asdict(cfg), "model": net.config.to_json(), "names": list(names), "sets": _sets_digest(sets)}
-    saved = _read_state(state, key) if state is not None else None
-    if saved is not None:
-        run.restore(saved)
+    rng, gen = np.random.default_rng(cfg.seed), torch.Generator().manual_seed(cfg.seed)
+    run = _Run(net, opt, proxies, rng, gen, deque(maxlen=max(cfg.swa_epochs, 1)))
+    if state is not None:  # what a state must be of to be gone on from
+        key = {"train_config": asdict(cfg), "model": net.config.to_json(), "names": list(names)}
+        key["sets"] = _sets_digest(sets)
+        if (saved := _read_state(state, key)) is not None:
+            run.restore(saved)
     history, start = run.history, len(run.history)
     bar = tqdm(
         range(start, cfg.epochs), initial=start, total=cfg.epochs, desc="training", unit="epoch", disable=not progress
@@ -499,7 +496,7 @@ def fit(
         history.append(record | {"seconds": run.before + time.perf_counter() - t0})
         bar.set_postfix(loss=f"{loss:.3f}", val=f"{val_acc:.3f}")
         if cfg.swa_epochs:
-            recent.append({k: v.detach().clone() for k, v in net.state_dict().items()})
+            run.recent.append({k: v.detach().clone() for k, v in net.state_dict().items()})
         if val_acc > run.best:
             run.best, run.best_epoch = val_acc, epoch
             run.best_state = {k: v.clone() for k, v in net.state_dict().items()}
@@ -509,13 +506,13 @@ def fit(
             save_checkpoint(run.doc(key, run.before + time.perf_counter() - t0), state)
     bar.close()
     if cfg.swa_epochs:
-        net.load_state_dict(average_states(list(recent)))
+        net.load_state_dict(average_states(list(run.recent)))
         # the statistics of the batches as training saw them (augmented), as a run's own running ones are
         train_batches = batches(sets["train"], cfg.batch_size, run.rng, cfg.bucket)
         recompute_batchnorm(net, (augment(x, m, a, cfg, metric, run.gen, turn) for x, m, a, _ in train_batches))
         val_acc = _accuracy(net, sets["val"])
         history.append(
-            {"swa_epochs": len(recent), "val_accuracy": val_acc, "seconds": run.before + time.perf_counter() - t0}
+            {"swa_epochs": len(run.recent), "val_accuracy": val_acc, "seconds": run.before + time.perf_counter() - t0}
         )
         return history, run.best_epoch
     assert run.best_state is not None

@@ -8,6 +8,9 @@ database and the service's journal need that; generated datasets and exported mo
 ``read_npz`` is the one way to read a whole ``.npz`` (no pickles), with errors that name the file and what it
 should have been.
 
+``arrays_digest`` is the one digest of a set of named arrays (a graph file's, the padded sets training
+reads): what a recorded run or a training state is matched by.
+
 ``check_format`` is the one check of a file's ``format`` and ``format_version`` fields, with an error that
 names the file, what it found and what this code reads.
 """
@@ -16,16 +19,28 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import os
 import shutil
 import uuid
 import zipfile
 import zlib
-from collections.abc import Collection, Iterator, Mapping
+from collections.abc import Collection, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+
+def arrays_digest(arrays: Iterable[tuple[str, np.ndarray]]) -> str:
+    """A short digest (16 hex digits of SHA-256) of named arrays, in the order given: each one's name,
+    dtype, shape and values, so equal arrays give equal digests however they were stored."""
+    digest = hashlib.sha256()
+    for name, array in arrays:
+        a = np.ascontiguousarray(array)
+        digest.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        digest.update(a.data)
+    return digest.hexdigest()[:16]
 
 
 def fsync_dir(folder: Path) -> None:
