@@ -21,6 +21,12 @@ computed once for the whole sequence, and a step is five operations forward and 
 factors that do not depend on the incoming gradient are computed for all steps at once).
 ``bench/training_speed.md`` has the measured difference.
 
+The two loops over the steps run compiled where they can (``models/stacked_gru_steps.cpp``, built once
+per machine by PyTorch's extension loader, ``compiled_steps``): the same arithmetic without Python and
+a dispatch between a step's operations. Where it cannot be built (no C++ compiler or ninja), or with
+``compiled=False``, the loops run in Python, to the same numbers up to float rounding (a test compares
+both with ``nn.GRU``).
+
 Steps past the end of a sequence (``steps > K``) get a zero input, as GSAP's zero padding to ``kmax``
 does (eq. 7): the input projection is then the bias alone, and the padded rows are never multiplied.
 
@@ -31,10 +37,41 @@ does (eq. 7): the input projection is then the bias alone, and the padded rows a
 
 from __future__ import annotations
 
+import functools
+import platform
+import sys
 from collections.abc import Sequence
+from pathlib import Path
+from types import ModuleType
 
 import torch
 from torch import nn
+
+#: The compiled loops' source.
+STEPS_SOURCE = Path(__file__).with_name("stacked_gru_steps.cpp")
+
+
+@functools.cache
+def compiled_steps() -> ModuleType | None:
+    """The loops of ``models/stacked_gru_steps.cpp`` compiled, or None where they cannot be built.
+
+    The first call on a machine builds them into PyTorch's extension cache (``TORCH_EXTENSIONS_DIR``,
+    by default ``~/.cache/torch_extensions``; about a minute, once), later calls and processes load
+    the build. ``-ffast-math`` lets GCC vectorise ``exp`` and ``tanh`` with glibc's vector maths
+    (``libmvec``, linked on Linux with glibc)."""
+    from torch.utils.cpp_extension import load
+
+    glibc = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
+    try:
+        return load(
+            "vpr_stacked_gru_steps",
+            [str(STEPS_SOURCE)],
+            extra_cflags=["-O3", "-ffast-math"],
+            extra_ldflags=["-lmvec"] if glibc else [],
+        )
+    except (RuntimeError, OSError, ImportError) as e:  # no compiler, no ninja, a failed build or link
+        print(f"stacked_gru: the compiled loops could not be built, they run in Python: {e}", file=sys.stderr)
+        return None
 
 
 class _StackedGRU(torch.autograd.Function):
@@ -42,11 +79,12 @@ class _StackedGRU(torch.autograd.Function):
 
     Shapes:
         w_ih: [P, 3H, C], b_ih: [P, 3H], w_hh: [P, 3H, H], b_hh: [P, 3H] (each GRU's weights, stacked),
-        xs: P tensors [B, K, C] -> [B, P * steps * H] (GRU-major, then step-major)
+        xs: P tensors [B, K, C] -> [B, P * steps * H] (GRU-major, then step-major); ``compiled`` picks the
+        loops (``compiled_steps`` or ``_forward_loop`` and ``_backward_loop``)
     """
 
     @staticmethod
-    def forward(ctx, steps: int, w_ih, b_ih, w_hh, b_hh, *xs: torch.Tensor) -> torch.Tensor:
+    def forward(ctx, steps: int, compiled: bool, w_ih, b_ih, w_hh, b_hh, *xs: torch.Tensor) -> torch.Tensor:
         p, (b, k, c), hid = len(xs), xs[0].shape, w_hh.shape[-1]
         # The input projections W_i x + b_i of the real steps, then what each step's one product starts
         # from: the r, z inputs with b_hr, b_hz added, and b_hn (in the n slot, which the product fills
@@ -56,25 +94,19 @@ class _StackedGRU(torch.autograd.Function):
             torch.addmm(b_ih[i], x.reshape(b * k, c), w_ih[i].t(), out=proj[i].view(b * k, 3 * hid))
         # step-major ([K, P, B, ...]) so that each step reads contiguous rows
         steps_first = proj.permute(2, 0, 1, 3)
-        base = proj.new_empty(k, p, b, 3 * hid)
-        torch.add(steps_first[..., : 2 * hid], b_hh[:, None, : 2 * hid], out=base[..., : 2 * hid])
-        base[..., 2 * hid :] = b_hh[:, None, 2 * hid :]
+        # g: each step's start (the product adds W_h h_{t-1} to it), then r_t, z_t (after the sigmoid)
+        # and W_hn h_{t-1} + b_hn
+        g = proj.new_empty(steps, p, b, 3 * hid)
+        torch.add(steps_first[..., : 2 * hid], b_hh[:, None, : 2 * hid], out=g[:k, ..., : 2 * hid])
+        g[:k, ..., 2 * hid :] = b_hh[:, None, 2 * hid :]
+        g[k:] = torch.cat([b_ih[:, : 2 * hid] + b_hh[:, : 2 * hid], b_hh[:, 2 * hid :]], -1)[:, None]
         gi_n = steps_first[..., 2 * hid :].contiguous()
-        tail = torch.cat([b_ih[:, : 2 * hid] + b_hh[:, : 2 * hid], b_hh[:, 2 * hid :]], -1)  # [P, 3H]
-        tail_base = tail[:, None].expand(p, b, -1).contiguous()  # [P, B, 3H]
         tail_n = b_ih[:, None, 2 * hid :].expand(p, b, -1).contiguous()
-        w = w_hh.transpose(1, 2)  # [P, H, 3H]
+        w = w_hh.transpose(1, 2).contiguous()  # [P, H, 3H]
         hs = proj.new_zeros(steps + 1, p, b, hid)  # hs[0] = h_0
-        g = proj.new_empty(steps, p, b, 3 * hid)  # r_t, z_t (after the sigmoid), W_hn h_{t-1} + b_hn
         n = proj.new_empty(steps, p, b, hid)
-        h_, g_, n_ = hs.unbind(0), g.unbind(0), n.unbind(0)
-        rz_, r_, z_, gn_ = (g[..., i:j].unbind(0) for i, j in ((0, 2 * hid), (0, hid), (hid, 2 * hid), (2 * hid, None)))
-        base_, gi_n = base.unbind(0), gi_n.unbind(0)
-        for t in range(steps):
-            torch.baddbmm(base_[t] if t < k else tail_base, h_[t], w, out=g_[t])
-            rz_[t].sigmoid_()
-            torch.addcmul(gi_n[t] if t < k else tail_n, r_[t], gn_[t], out=n_[t]).tanh_()
-            torch.lerp(n_[t], h_[t], z_[t], out=h_[t + 1])  # (1 - z) n + z h
+        (compiled_steps().forward_steps if compiled else _forward_loop)(g, gi_n, tail_n, w, hs, n, k)
+        ctx.compiled = compiled
         ctx.save_for_backward(w_ih, w_hh, hs, g, n, *xs)
         return hs[1:].permute(2, 1, 0, 3).reshape(b, p * steps * hid)
 
@@ -83,26 +115,11 @@ class _StackedGRU(torch.autograd.Function):
         w_ih, w_hh, hs, g, n, *xs = ctx.saved_tensors
         steps, p, b, hid = n.shape
         k = xs[0].shape[1]
-        r, z, gn = g[..., :hid], g[..., hid : 2 * hid], g[..., 2 * hid :]
-        # The factors that do not depend on the incoming gradient dh, for every step at once (a_* are the
-        # pre-activations): dL/da_n = dh (1 - z)(1 - n^2); dL/da_z = dh (h - n) z (1 - z);
-        # dL/da_r = dL/da_n (W_hn h + b_hn) r (1 - r); dL/d(W_hn h + b_hn) = dL/da_n r.
-        f_n = (1 - z) * (1 - n * n)
-        f_z = (hs[:-1] - n) * z * (1 - z)
-        f_r = gn * r * (1 - r)
         dgh = dout.new_empty(steps, p, b, 3 * hid)  # dL/d(W_h h_{t-1} + b_h), gates r, z, n
         dan = dout.new_empty(steps, p, b, hid)  # dL/da_n
-        d_r, d_z, d_gn = (dgh[..., i * hid : (i + 1) * hid].unbind(0) for i in range(3))
-        dgh_, dan_, f_n_, f_z_, f_r_, r_, z_ = (t.unbind(0) for t in (dgh, dan, f_n, f_z, f_r, r, z))
-        dout_ = dout.view(b, p, steps, hid).permute(2, 1, 0, 3).unbind(0)  # [P, B, H] per step
-        dh = dout_[steps - 1].contiguous()
-        for t in range(steps - 1, -1, -1):
-            torch.mul(dh, f_n_[t], out=dan_[t])
-            torch.mul(dh, f_z_[t], out=d_z[t])
-            torch.mul(dan_[t], f_r_[t], out=d_r[t])
-            torch.mul(dan_[t], r_[t], out=d_gn[t])
-            if t > 0:  # dL/dh_{t-1} = the output's own gradient + dh z + dL/d(W_h h + b_h) W_h
-                dh = torch.baddbmm(torch.addcmul(dout_[t - 1], dh, z_[t]), dgh_[t], w_hh)  # w_hh: [P, 3H, H]
+        dout_steps = dout.view(b, p, steps, hid).permute(2, 1, 0, 3)  # [steps, P, B, H]
+        loop = compiled_steps().backward_steps if ctx.compiled else _backward_loop
+        loop(dout_steps.contiguous(), hs, g, n, w_hh.contiguous(), dgh, dan)
         # the input projections' gradient, real steps only (past K the input was zero), as [P, B, K, 3H]
         dproj = dout.new_empty(p, b, k, 3 * hid)
         dproj.permute(2, 0, 1, 3)[..., : 2 * hid].copy_(dgh[:k, ..., : 2 * hid])
@@ -116,10 +133,49 @@ class _StackedGRU(torch.autograd.Function):
         db_ih = torch.cat([db_hh[:, : 2 * hid], dan.sum(dim=0).sum(dim=1)], dim=-1)
         h_prev = hs[:-1].permute(1, 3, 0, 2).reshape(p, hid, steps * b)
         dw_hh = torch.bmm(h_prev, dgh.permute(1, 0, 2, 3).reshape(p, steps * b, 3 * hid)).transpose(1, 2)
-        return None, dw_ih, db_ih, dw_hh, db_hh, *dxs
+        return None, None, dw_ih, db_ih, dw_hh, db_hh, *dxs
 
 
-def stacked_gru(grus: Sequence[nn.GRU], sequences: Sequence[torch.Tensor], steps: int) -> torch.Tensor:
+def _forward_loop(g, gi_n, tail_n, w, hs, n, k: int) -> None:
+    """The forward recurrence in Python: fills ``g``, ``hs`` and ``n`` (``forward_steps`` of the compiled
+    loops, ``models/stacked_gru_steps.cpp``, which documents the arguments; the same arithmetic)."""
+    hid = n.shape[-1]
+    h_, g_, n_, gi_n_ = hs.unbind(0), g.unbind(0), n.unbind(0), gi_n.unbind(0)
+    rz_, r_, z_, gn_ = (g[..., i:j].unbind(0) for i, j in ((0, 2 * hid), (0, hid), (hid, 2 * hid), (2 * hid, None)))
+    for t in range(g.shape[0]):
+        g_[t].baddbmm_(h_[t], w)  # the step's start + W_h h_{t-1}
+        rz_[t].sigmoid_()
+        torch.addcmul(gi_n_[t] if t < k else tail_n, r_[t], gn_[t], out=n_[t]).tanh_()
+        torch.lerp(n_[t], h_[t], z_[t], out=h_[t + 1])  # (1 - z) n + z h
+
+
+def _backward_loop(dout_steps, hs, g, n, w_hh, dgh, dan) -> None:
+    """The backward recurrence in Python: fills ``dgh`` and ``dan`` (``backward_steps`` of the compiled
+    loops, the same arithmetic)."""
+    steps, hid = n.shape[0], n.shape[-1]
+    r, z, gn = g[..., :hid], g[..., hid : 2 * hid], g[..., 2 * hid :]
+    # The factors that do not depend on the incoming gradient dh, for every step at once (a_* are the
+    # pre-activations): dL/da_n = dh (1 - z)(1 - n^2); dL/da_z = dh (h - n) z (1 - z);
+    # dL/da_r = dL/da_n (W_hn h + b_hn) r (1 - r); dL/d(W_hn h + b_hn) = dL/da_n r.
+    f_n = (1 - z) * (1 - n * n)
+    f_z = (hs[:-1] - n) * z * (1 - z)
+    f_r = gn * r * (1 - r)
+    d_r, d_z, d_gn = (dgh[..., i * hid : (i + 1) * hid].unbind(0) for i in range(3))
+    dgh_, dan_, f_n_, f_z_, f_r_, r_, z_ = (t.unbind(0) for t in (dgh, dan, f_n, f_z, f_r, r, z))
+    dout_ = dout_steps.unbind(0)
+    dh = dout_[steps - 1].contiguous()
+    for t in range(steps - 1, -1, -1):
+        torch.mul(dh, f_n_[t], out=dan_[t])
+        torch.mul(dh, f_z_[t], out=d_z[t])
+        torch.mul(dan_[t], f_r_[t], out=d_r[t])
+        torch.mul(dan_[t], r_[t], out=d_gn[t])
+        if t > 0:  # dL/dh_{t-1} = the output's own gradient + dh z + dL/d(W_h h + b_h) W_h
+            dh = torch.baddbmm(torch.addcmul(dout_[t - 1], dh, z_[t]), dgh_[t], w_hh)  # w_hh: [P, 3H, H]
+
+
+def stacked_gru(
+    grus: Sequence[nn.GRU], sequences: Sequence[torch.Tensor], steps: int, compiled: bool | None = None
+) -> torch.Tensor:
     """Each GRU of ``grus`` over its sequence, zero-padded to ``steps``; every step's output kept.
 
     Equal to ``torch.cat([gru(F.pad(x, (0, 0, 0, steps - K)))[0].reshape(B, -1) for gru, x in ...], -1)``.
@@ -129,6 +185,8 @@ def stacked_gru(grus: Sequence[nn.GRU], sequences: Sequence[torch.Tensor], steps
             and hidden size.
         sequences: one [B, K, C] tensor per GRU, all of one shape, ``K <= steps``.
         steps: the length the sequences are zero-padded to.
+        compiled: run the loops compiled (``compiled_steps``; an error where they cannot be built) or in
+            Python; by default compiled where they are built and the tensors are float32 on the CPU.
 
     Shapes:
         -> [B, len(grus) * steps * H]: the first GRU's outputs, step 0's H values first, then the next GRU's.
@@ -149,4 +207,9 @@ def stacked_gru(grus: Sequence[nn.GRU], sequences: Sequence[torch.Tensor], steps
         torch.stack([getattr(g, name) for g in grus])
         for name in ("weight_ih_l0", "bias_ih_l0", "weight_hh_l0", "bias_hh_l0")
     )
-    return _StackedGRU.apply(steps, *weights, *(x.contiguous() for x in sequences))
+    if compiled is None:
+        x = sequences[0]
+        compiled = x.dtype == torch.float32 and x.device.type == "cpu" and compiled_steps() is not None
+    elif compiled and compiled_steps() is None:
+        raise RuntimeError("the compiled loops of stacked_gru could not be built (see the line above)")
+    return _StackedGRU.apply(steps, compiled, *weights, *(x.contiguous() for x in sequences))

@@ -1,12 +1,29 @@
-"""``stacked_gru`` against ``torch.nn.GRU`` itself: outputs and every gradient, with and without padding."""
+"""``stacked_gru`` against ``torch.nn.GRU`` itself: outputs and every gradient, with and without padding,
+with the compiled loops and the Python ones."""
 
 from __future__ import annotations
+
+import importlib.util
+import shutil
 
 import pytest
 import torch
 from torch.nn import functional as F
 
-from vpr.models.stacked_gru import stacked_gru
+from vpr.models.stacked_gru import compiled_steps, stacked_gru
+
+LOOPS = [
+    pytest.param(False, id="python"),
+    # where a C++ compiler and ninja are there (CI), the loops must build: a failed build fails the test
+    pytest.param(
+        True,
+        id="compiled",
+        marks=pytest.mark.skipif(
+            shutil.which("c++") is None or importlib.util.find_spec("ninja") is None,
+            reason="no C++ compiler or ninja to build the compiled loops",
+        ),
+    ),
+]
 
 
 def _reference(grus, xs, steps):
@@ -17,8 +34,9 @@ def _reference(grus, xs, steps):
     return torch.cat(outs, dim=-1)
 
 
+@pytest.mark.parametrize("compiled", LOOPS)
 @pytest.mark.parametrize(("pools", "length", "steps"), [(3, 7, 10), (3, 10, 10), (1, 4, 9), (2, 1, 5)])
-def test_outputs_and_gradients_are_nn_grus(pools, length, steps):
+def test_outputs_and_gradients_are_nn_grus(pools, length, steps, compiled):
     torch.manual_seed(pools * 100 + length)
     grus = [torch.nn.GRU(5, 4, batch_first=True) for _ in range(pools)]
     xs = [torch.randn(6, length, 5, requires_grad=True) for _ in range(pools)]
@@ -28,19 +46,49 @@ def test_outputs_and_gradients_are_nn_grus(pools, length, steps):
     def grads(out):
         return torch.autograd.grad((out * weights).sum(), xs + params)
 
-    ref, got = _reference(grus, xs, steps), stacked_gru(grus, xs, steps)
+    ref, got = _reference(grus, xs, steps), stacked_gru(grus, xs, steps, compiled=compiled)
     assert got.shape == (6, pools * steps * 4)
     torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
     for r, g in zip(grads(ref), grads(got), strict=True):
         torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
 
 
-def test_without_gradients_it_gives_the_same_outputs():
+@pytest.mark.parametrize("compiled", LOOPS)
+def test_without_gradients_it_gives_the_same_outputs(compiled):
     torch.manual_seed(1)
     grus = [torch.nn.GRU(3, 2, batch_first=True) for _ in range(3)]
     xs = [torch.randn(4, 5, 3) for _ in range(3)]
     with torch.no_grad():
-        torch.testing.assert_close(stacked_gru(grus, xs, 8), _reference(grus, xs, 8), rtol=1e-5, atol=1e-6)
+        got = stacked_gru(grus, xs, 8, compiled=compiled)
+        torch.testing.assert_close(got, _reference(grus, xs, 8), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("compiled", LOOPS)
+def test_gsap_sized_gates_and_saturated_inputs_match(compiled):
+    """GSAP's own sizes (three GRUs of 32 over 100 steps, batch 32: the rows the compiled loops
+    vectorise) and inputs large enough to saturate the sigmoid and tanh."""
+    torch.manual_seed(2)
+    grus = [torch.nn.GRU(16, 32, batch_first=True) for _ in range(3)]
+    xs = [(torch.randn(32, 40, 16) * 20).requires_grad_() for _ in range(3)]
+    ref, got = _reference(grus, xs, 100), stacked_gru(grus, xs, 100, compiled=compiled)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+    weights = torch.randn_like(ref)
+    expected, grads = (torch.autograd.grad((out * weights).sum(), xs) for out in (ref, got))
+    for r, g in zip(expected, grads, strict=True):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-4)
+
+
+def test_by_default_the_compiled_loops_run_where_they_are_built():
+    torch.manual_seed(3)
+    grus = [torch.nn.GRU(3, 2, batch_first=True)]
+    x = torch.randn(2, 4, 3, requires_grad=True)
+    out = stacked_gru(grus, [x], 6)
+    assert out.grad_fn.compiled is (compiled_steps() is not None)
+    # float64 has no compiled loops: the Python ones, to the reference's numbers
+    grus64 = [torch.nn.GRU(3, 2, batch_first=True).double()]
+    out64 = stacked_gru(grus64, [x.double()], 6)
+    assert out64.grad_fn.compiled is False
+    torch.testing.assert_close(out64, _reference(grus64, [x.double()], 6))
 
 
 def test_bad_arguments_are_named():

@@ -186,16 +186,21 @@ def test_node_order_matters_only_for_the_paper_order(tiny_dense_graphs, tmp_path
     for order, scores in (("score", "bounded"), ("paper", "raw")):
         cfg = TrainConfig(kmax=50, hidden=32, gru_size=8, epochs=6, patience=6, gsap_order=order, gsap_scores=scores)
         ckpt = train(tiny_dense_graphs, tmp_path / order, cfg, progress=False)
-        plain, _ = evaluate_checkpoint(ckpt, tiny_dense_graphs)
-        shuffled, _ = evaluate_checkpoint(ckpt, tiny_dense_graphs, shuffle_nodes=1)
-        results[order] = (plain, shuffled)
-    plain, shuffled = results["score"]
+        results[order] = [evaluate_checkpoint(ckpt, tiny_dense_graphs, shuffle_nodes=s) for s in (None, 1)]
+    # the queries' best-match similarities (the PR curve's thresholds): the same with the nodes shuffled
+    # for the score order, other ones for the paper's (its embeddings follow the listing order)
+    (plain, plain_pr), (shuffled, shuffled_pr) = results["score"]
     assert shuffled["accuracy"] == pytest.approx(plain["accuracy"]) and shuffled["recall@1"] == pytest.approx(
         plain["recall@1"]
     )
+
+    def same(a, b, rtol):
+        return a.shape == b.shape and np.allclose(a, b, rtol=rtol, atol=rtol / 10)
+
+    assert same(shuffled_pr.thresholds, plain_pr.thresholds, 1e-5)
     assert plain["gsap_score_max"] < 1.0  # bounded scores
-    plain, shuffled = results["paper"]
-    assert (shuffled["accuracy"], shuffled["recall@1"]) != (plain["accuracy"], plain["recall@1"])
+    (_, plain_pr), (_, shuffled_pr) = results["paper"]
+    assert not same(shuffled_pr.thresholds, plain_pr.thresholds, 1e-3)
 
 
 def test_open_set_trains_without_the_held_out_places(tiny_dense_graphs, tmp_path):
