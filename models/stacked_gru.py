@@ -37,8 +37,8 @@ does (eq. 7): the input projection is then the bias alone, and the padded rows a
 
 from __future__ import annotations
 
+import ctypes.util
 import functools
-import platform
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -58,16 +58,16 @@ def compiled_steps() -> ModuleType | None:
     The first call on a machine builds them into PyTorch's extension cache (``TORCH_EXTENSIONS_DIR``,
     by default ``~/.cache/torch_extensions``; about a minute, once), later calls and processes load
     the build. ``-ffast-math`` lets GCC vectorise ``exp`` and ``tanh`` with glibc's vector maths
-    (``libmvec``, linked on Linux with glibc)."""
+    (``libmvec``), linked where the system has it (glibc declares the vector functions only where it
+    ships them: x86_64, and aarch64 since glibc 2.38; elsewhere the calls stay scalar)."""
     from torch.utils.cpp_extension import load
 
-    glibc = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
     try:
         return load(
             "vpr_stacked_gru_steps",
             [str(STEPS_SOURCE)],
             extra_cflags=["-O3", "-ffast-math"],
-            extra_ldflags=["-lmvec"] if glibc else [],
+            extra_ldflags=["-lmvec"] if ctypes.util.find_library("mvec") else [],
         )
     except (RuntimeError, OSError, ImportError) as e:  # no compiler, no ninja, a failed build or link
         print(f"stacked_gru: the compiled loops could not be built, they run in Python: {e}", file=sys.stderr)
