@@ -103,3 +103,14 @@ def test_bad_arguments_are_named():
         stacked_gru(grus[:1], [torch.zeros(1, 5, 3)], 4)
     with pytest.raises(ValueError, match="1 GRUs but 2 sequences"):
         stacked_gru(grus[:1], [torch.zeros(1, 2, 3)] * 2, 4)
+
+
+def test_a_failed_build_says_so_and_leaves_the_python_loops(monkeypatch, capsys):
+    from torch.utils import cpp_extension
+
+    def no_compiler(*args, **kwargs):
+        raise RuntimeError("Ninja is required to load C++ extensions")
+
+    monkeypatch.setattr(cpp_extension, "load", no_compiler)
+    assert compiled_steps.__wrapped__() is None  # the uncached function: this call's own build
+    assert "could not be built, they run in Python: Ninja is required" in capsys.readouterr().err
