@@ -37,38 +37,88 @@ does (eq. 7): the input projection is then the bias alone, and the padded rows a
 
 from __future__ import annotations
 
+import contextlib
 import ctypes.util
 import functools
+import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import ModuleType
 
 import torch
 from torch import nn
 
-#: The compiled loops' source.
+try:
+    import fcntl
+except ImportError:  # Windows: no flock, PyTorch's own lock file alone (build_lock)
+    fcntl = None
+
+#: The compiled loops' source, and the name of their build.
 STEPS_SOURCE = Path(__file__).with_name("stacked_gru_steps.cpp")
+EXTENSION = "vpr_stacked_gru_steps"
+
+
+def build_directory() -> Path:
+    """Where the compiled loops are built and cached: the folder PyTorch's extension loader picks for a
+    CPU build, ``$TORCH_EXTENSIONS_DIR/vpr_stacked_gru_steps``, by default
+    ``~/.cache/torch_extensions/py311_cpu/vpr_stacked_gru_steps`` (for Python 3.11)."""
+    from torch.utils.cpp_extension import get_default_build_root
+
+    if root := os.environ.get("TORCH_EXTENSIONS_DIR"):
+        return Path(root) / EXTENSION
+    version = f"py{sys.version_info.major}{sys.version_info.minor}{getattr(sys, 'abiflags', '')}"
+    return Path(get_default_build_root()) / f"{version}_cpu" / EXTENSION
+
+
+@contextlib.contextmanager
+def build_lock(folder: Path) -> Iterator[None]:
+    """This machine's lock on building (or loading) the loops in ``folder``, held while in the block.
+
+    PyTorch's loader marks a build in progress with a file ``lock`` in the folder, which every process
+    holds for its first load (even when there is nothing to build) and waits on, without a limit, while
+    it exists. A process killed in that time (SIGKILL, SIGTERM, out of memory) leaves the file, and every
+    later process would hang on it. This lock is an ``flock`` on a file beside it, which the system
+    releases when its holder dies; while it is held no other process of this code is in the loader, so
+    a ``lock`` file there was left by a dead one and is removed (a line on stderr says so)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    if fcntl is None:
+        yield
+        return
+    with open(folder / "vpr-build.flock", "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print("stacked_gru: waiting for another process building the compiled loops", file=sys.stderr)
+            fcntl.flock(f, fcntl.LOCK_EX)
+        stale = folder / "lock"
+        if stale.exists():
+            print(f"stacked_gru: removing {stale}, left by a process killed while building", file=sys.stderr)
+            stale.unlink(missing_ok=True)
+        yield  # closing the file releases the lock
 
 
 @functools.cache
 def compiled_steps() -> ModuleType | None:
     """The loops of ``models/stacked_gru_steps.cpp`` compiled, or None where they cannot be built.
 
-    The first call on a machine builds them into PyTorch's extension cache (``TORCH_EXTENSIONS_DIR``,
-    by default ``~/.cache/torch_extensions``; about a minute, once), later calls and processes load
-    the build. ``-ffast-math`` lets GCC vectorise ``exp`` and ``tanh`` with glibc's vector maths
-    (``libmvec``), linked where the system has it (glibc declares the vector functions only where it
-    ships them: x86_64, and aarch64 since glibc 2.38; elsewhere the calls stay scalar)."""
+    The first call on a machine builds them into ``build_directory()`` (about a minute, once), later
+    calls and processes load the build; processes building at once wait on each other (``build_lock``).
+    ``-ffast-math`` lets GCC vectorise ``exp`` and ``tanh`` with glibc's vector maths (``libmvec``),
+    linked where the system has it (glibc declares the vector functions only where it ships them:
+    x86_64, and aarch64 since glibc 2.38; elsewhere the calls stay scalar)."""
     from torch.utils.cpp_extension import load
 
+    folder = build_directory()
     try:
-        return load(
-            "vpr_stacked_gru_steps",
-            [str(STEPS_SOURCE)],
-            extra_cflags=["-O3", "-ffast-math"],
-            extra_ldflags=["-lmvec"] if ctypes.util.find_library("mvec") else [],
-        )
+        with build_lock(folder):
+            return load(
+                EXTENSION,
+                [str(STEPS_SOURCE)],
+                extra_cflags=["-O3", "-ffast-math"],
+                extra_ldflags=["-lmvec"] if ctypes.util.find_library("mvec") else [],
+                build_directory=str(folder),
+            )
     except (RuntimeError, OSError, ImportError) as e:  # no compiler, no ninja, a failed build or link
         print(f"stacked_gru: the compiled loops could not be built, they run in Python: {e}", file=sys.stderr)
         return None

@@ -1,29 +1,26 @@
 """``stacked_gru`` against ``torch.nn.GRU`` itself: outputs and every gradient, with and without padding,
-with the compiled loops and the Python ones."""
+with the compiled loops and the Python ones; the loops' build and its lock."""
 
 from __future__ import annotations
 
 import importlib.util
+import os
 import shutil
+import subprocess
+import sys
 
 import pytest
 import torch
 from torch.nn import functional as F
 
-from vpr.models.stacked_gru import compiled_steps, stacked_gru
+from vpr.models.stacked_gru import EXTENSION, build_directory, build_lock, compiled_steps, stacked_gru
 
-LOOPS = [
-    pytest.param(False, id="python"),
-    # where a C++ compiler and ninja are there (CI), the loops must build: a failed build fails the test
-    pytest.param(
-        True,
-        id="compiled",
-        marks=pytest.mark.skipif(
-            shutil.which("c++") is None or importlib.util.find_spec("ninja") is None,
-            reason="no C++ compiler or ninja to build the compiled loops",
-        ),
-    ),
-]
+# where a C++ compiler and ninja are there (CI), the loops must build: a failed build fails the test
+NEEDS_COMPILER = pytest.mark.skipif(
+    shutil.which("c++") is None or importlib.util.find_spec("ninja") is None,
+    reason="no C++ compiler or ninja to build the compiled loops",
+)
+LOOPS = [pytest.param(False, id="python"), pytest.param(True, id="compiled", marks=NEEDS_COMPILER)]
 
 
 def _reference(grus, xs, steps):
@@ -114,3 +111,52 @@ def test_a_failed_build_says_so_and_leaves_the_python_loops(monkeypatch, capsys)
     monkeypatch.setattr(cpp_extension, "load", no_compiler)
     assert compiled_steps.__wrapped__() is None  # the uncached function: this call's own build
     assert "could not be built, they run in Python: Ninja is required" in capsys.readouterr().err
+
+
+def test_a_lock_left_by_a_killed_build_is_removed(tmp_path, capsys):
+    (tmp_path / "lock").write_text("")  # PyTorch's build marker, its process gone
+    with build_lock(tmp_path):
+        assert not (tmp_path / "lock").exists()
+    assert "left by a process killed while building" in capsys.readouterr().err
+
+
+def test_a_live_build_is_waited_for_and_its_lock_kept(tmp_path, capsys):
+    # another process holds the build lock and PyTorch's marker, then ends its build (removes the marker)
+    holder = (
+        "import fcntl, pathlib, sys, time\n"
+        f"d = pathlib.Path({str(tmp_path)!r})\n"
+        "f = open(d / 'vpr-build.flock', 'a'); fcntl.flock(f, fcntl.LOCK_EX)\n"
+        "(d / 'lock').write_text(''); print('held', flush=True)\n"
+        "time.sleep(0.5); (d / 'lock').unlink()\n"
+    )
+    child = subprocess.Popen([sys.executable, "-c", holder], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "held"
+        with build_lock(tmp_path):
+            assert child.wait(timeout=60) == 0  # the lock came free only when the holder had ended
+            assert not (tmp_path / "lock").exists()
+    finally:
+        child.kill()
+    err = capsys.readouterr().err
+    assert "waiting for another process building" in err
+    assert "left by a process killed" not in err
+
+
+@NEEDS_COMPILER
+def test_the_loops_load_past_a_lock_left_by_a_killed_build(tmp_path):
+    # the build of this session, copied with a stale marker where PyTorch's loader looks for it: without
+    # build_lock the loader would wait on it for ever
+    assert compiled_steps() is not None
+    shutil.copytree(build_directory(), tmp_path / EXTENSION)
+    (tmp_path / EXTENSION / "lock").write_text("")
+    load = "from vpr.models.stacked_gru import compiled_steps; print(compiled_steps() is not None)"
+    out = subprocess.run(
+        [sys.executable, "-c", load],
+        env=os.environ | {"TORCH_EXTENSIONS_DIR": str(tmp_path)},
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    assert out.stdout.strip() == "True"
+    assert "left by a process killed while building" in out.stderr
