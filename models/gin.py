@@ -45,9 +45,13 @@ class DenseGINConv(nn.Module):
         if not train_eps:
             self.register_buffer("eps_fixed", torch.tensor([eps]))
 
-    def forward(self, x: torch.Tensor, adj: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def aggregate(self, x: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        """The MLP's input, (1 + eps) x_i + the sum of the neighbours' x_j: [B, K, F]."""
         eps = self.eps if self.eps is not None else self.eps_fixed
-        h = (1.0 + eps) * x + torch.bmm(adj, x)
+        return (1.0 + eps) * x + torch.bmm(adj, x)
+
+    def forward(self, x: torch.Tensor, adj: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        h = self.aggregate(x, adj)
         if torch.onnx.is_in_onnx_export():  # a fixed graph for the runtime: every row, then the mask
             return self.mlp(h) * mask.unsqueeze(-1)
         return on_real_rows(h, mask, self.mlp)

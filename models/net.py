@@ -25,6 +25,7 @@ from torch.nn import functional as F
 from vpr.models.gin import DenseGINConv
 from vpr.models.gsap import GSAP, ORDERS, SCORES
 from vpr.models.norm import MaskedBatchNorm
+from vpr.models.padding import on_real_rows
 from vpr.models.pooling import POOLINGS, AddPool, MaxPool, MeanPool, Set2SetPool
 from vpr.models.stacked_gru import stacked_gru
 
@@ -86,7 +87,10 @@ class GraphVPRNet(nn.Module):
         """Node features after each unit's GIN -> ReLU -> BatchNorm: three [B, K, hidden] tensors."""
         x, states = features, []
         for conv, norm in zip(self.convs, self.norms, strict=True):
-            x = norm(F.relu(conv(x, adjacency, mask)), mask)
+            if torch.onnx.is_in_onnx_export():  # a fixed graph for the runtime: each layer over every row
+                x = norm(F.relu(conv(x, adjacency, mask)), mask)
+            else:  # GIN's MLP, the ReLU and BatchNorm in one pass over the real rows: the same numbers
+                x = on_real_rows(conv.aggregate(x, adjacency), mask, lambda r, c=conv, n=norm: n.rows(F.relu(c.mlp(r))))
             states.append(x)
         return states
 

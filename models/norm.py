@@ -36,25 +36,31 @@ class MaskedBatchNorm(nn.Module):
         self.register_buffer("running_mean", torch.zeros(channels))
         self.register_buffer("running_var", torch.ones(channels))
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        m = mask.unsqueeze(-1)
-        if self.training and int((mask > 0).sum()) >= 2:  # BatchNorm1d refuses one value per channel too
-            # the real rows through PyTorch's own batch norm (one fused kernel each way, and the running
-            # statistics updated as BatchNorm1d does), then back in their places
-            return on_real_rows(
-                x,
-                mask,
-                lambda rows: F.batch_norm(
-                    rows,
-                    self.running_mean,
-                    self.running_var,
-                    self.weight,
-                    self.bias,
-                    training=True,
-                    momentum=self.momentum,
-                    eps=self.eps,
-                ),
+    def rows(self, real: torch.Tensor) -> torch.Tensor:
+        """The normalisation of the real rows alone, stacked as one ``[N, C]`` matrix (``GraphVPRNet``
+        runs it inside its GIN's pass over the real rows): in training PyTorch's own batch norm of them
+        (one fused kernel each way, and the running statistics updated as ``BatchNorm1d`` does), else
+        ``running``."""
+        if self.training and real.shape[0] >= 2:  # BatchNorm1d refuses one value per channel too
+            return F.batch_norm(
+                real,
+                self.running_mean,
+                self.running_var,
+                self.weight,
+                self.bias,
+                training=True,
+                momentum=self.momentum,
+                eps=self.eps,
             )
-        # the running statistics as one scale and one shift, which the ONNX exporter folds to constants
+        return self.running(real)
+
+    def running(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` normalised by the running statistics, as one scale and one shift (which the ONNX
+        exporter folds to constants)."""
         scale = self.weight / torch.sqrt(self.running_var + self.eps)
-        return (x * scale + (self.bias - self.running_mean * scale)) * m
+        return x * scale + (self.bias - self.running_mean * scale)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        if self.training:
+            return on_real_rows(x, mask, self.rows)  # the real rows, then back in their places
+        return self.running(x) * mask.unsqueeze(-1)

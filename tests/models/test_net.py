@@ -83,3 +83,37 @@ def test_a_batch_cut_to_its_largest_graph_gives_the_same_outputs(make_batch, poo
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(cut[3], full[3][:, :11], rtol=1e-4, atol=1e-5)
     assert not full[3][:, 11:].any()  # nothing flows to the padding that was cut
+
+
+@pytest.mark.parametrize("training", [True, False])
+def test_the_units_in_one_pass_over_the_real_rows_are_the_layers_one_by_one(make_batch, monkeypatch, training):
+    """Training and evaluation run each unit's GIN MLP, ReLU and BatchNorm in one pass over the real rows,
+    the export runs the layers one by one over every row: the same node states, gradients and BatchNorm
+    running statistics."""
+    b = make_batch(12, [5, 13, 1, 0, 8], kmax=16, f=9, p_edge=0.4)
+    torch.manual_seed(0)
+    net = GraphVPRNet(ModelConfig(in_channels=9, num_classes=4, kmax=16, hidden=16, pooling="max", dropout=0.0))
+    net.train(training)
+    start = {k: v.clone() for k, v in net.state_dict().items()}
+
+    def states_and_grads() -> tuple[list[torch.Tensor], list[torch.Tensor], dict[str, torch.Tensor]]:
+        net.load_state_dict(start)
+        net.zero_grad()
+        states = net.node_states(b.x, b.mask, b.adj)
+        sum((s * torch.linspace(-1, 1, s.numel()).view_as(s)).sum() for s in states).backward()
+        return (
+            [s.detach() for s in states],
+            [p.grad.clone() for p in net.parameters() if p.grad is not None],
+            {k: v.clone() for k, v in net.state_dict().items() if "running" in k},
+        )
+
+    fused = states_and_grads()
+    monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)  # the path the export traces
+    layers = states_and_grads()
+    for got, want in zip([*fused[0], *fused[1]], [*layers[0], *layers[1]], strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    for name, want in layers[2].items():
+        torch.testing.assert_close(fused[2][name], want, rtol=1e-6, atol=1e-7)
+    assert not any(s[b.mask == 0].any() for s in fused[0])  # padded rows stay zero
+    if training:
+        assert not torch.equal(layers[2]["norms.0.running_mean"], start["norms.0.running_mean"])
