@@ -128,7 +128,13 @@ class GSAP(nn.Module):
         xs = x * self.bound(raw).unsqueeze(-1)  # eq. (6); padding rows stay 0
         if self.order == "score":
             order = self.sort_order(x, raw, mask)
-            xs = xs.gather(1, order.unsqueeze(-1).expand_as(xs))
+            if torch.onnx.is_in_onnx_export():
+                return xs.gather(1, order.unsqueeze(-1).expand_as(xs))
+            # the same rows picked whole by their flat index: a copy per row, where ``gather`` reads an
+            # index per value and its gradient is scattered value by value
+            b, k, c = xs.shape
+            rows = (order + torch.arange(b, device=order.device).unsqueeze(1) * k).reshape(-1)
+            xs = xs.reshape(b * k, c).index_select(0, rows).view(b, k, c)
         return xs
 
     def forward(self, x: torch.Tensor, adj: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
