@@ -7,9 +7,12 @@
 
 Each cell is a fresh process that imports ``vpr`` from one checkout (the older one's packages linked
 under ``vpr``, first on ``PYTHONPATH``: ``vpr.baselines.checkout``) and times ``models.train.fit``
-(training batches and the validation pass, as ``vpr-train`` runs them) for a few epochs on the first
-graphs of the file's training split. The cells alternate between the checkouts in every round, so that
-a busy moment of a shared machine does not fall on one side only; the ratio is written per round.
+(training batches and the validation pass, as ``vpr-train`` runs them) on the first graphs of the file's
+training split: one epoch of a fresh network (the process's first, with its start-up: first use of
+memory and kernels, the compiled loops' load), then a few epochs of another fresh network of the same
+seed, as the epochs of a run of tens of epochs go (``s / epoch``). The cells alternate between the
+checkouts in every round, so that a busy moment of a shared machine does not fall on one side only; the
+ratio is written per round.
 ``--accuracy-seeds`` then trains each checkout with early stopping on validation accuracy (at most
 ``--accuracy-epochs``) on the whole file, once per seed, and compares the test accuracy and Recall@1.
 """
@@ -56,13 +59,20 @@ def worker(job: dict) -> dict:
     data = GraphSplit.of(gd, SplitConfig(seed=cfg.seed), cfg.features, cfg.kmax)
     n = job["graphs_per_epoch"]
     sets = {"train": data.pad(data.parts["train"][:n]), "val": data.pad(data.parts["val"][: n // 3])}
-    torch.manual_seed(cfg.seed)
-    net = GraphVPRNet(
-        ModelConfig(in_channels=len(data.columns), num_classes=len(data.class_to_place), pooling=cfg.pooling)
-    )
-    t0 = time.perf_counter()
-    history, _ = fit(net, sets, cfg, data.names, progress=False)
-    return {"seconds_per_epoch": (time.perf_counter() - t0) / len(history), "val_accuracy": history[-1]["val_accuracy"]}
+
+    def timed(epochs: int) -> tuple[float, list[dict]]:
+        """Seconds per epoch of a fresh network trained for ``epochs``, and its history."""
+        torch.manual_seed(cfg.seed)
+        net = GraphVPRNet(
+            ModelConfig(in_channels=len(data.columns), num_classes=len(data.class_to_place), pooling=cfg.pooling)
+        )
+        t0 = time.perf_counter()
+        history, _ = fit(net, sets, dataclasses.replace(cfg, epochs=epochs), data.names, progress=False)
+        return (time.perf_counter() - t0) / len(history), history
+
+    first, _ = timed(1)  # the process's first epoch: its start-up too (first use of memory, kernels, loads)
+    later, history = timed(cfg.epochs)  # then the same training again, as the epochs of a run go
+    return {"first_epoch_seconds": first, "seconds_per_epoch": later, "val_accuracy": history[-1]["val_accuracy"]}
 
 
 def run_cell(checkout: Path | None, job: dict) -> dict:
@@ -98,8 +108,9 @@ def speed_rows(args: argparse.Namespace, trees: dict[str, Path | None]) -> tuple
                 results.append({"round": rnd + 1, "threads": threads, "tree": tree, "pooling": pooling} | job | r)
                 print(f"round {rnd + 1} {threads} threads {tree} {pooling} bucket {bucket}: {r}", file=sys.stderr)
     lines = [
-        "| round | threads | checkout | pooling | bucket | s / epoch | GSAP speed-up against `before` |",
-        "|---|---|---|---|---|---|---|",
+        "| round | threads | checkout | pooling | bucket | s / epoch | GSAP speed-up against `before` | "
+        "first epoch, s | speed-up |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         ref = next(
@@ -107,11 +118,15 @@ def speed_rows(args: argparse.Namespace, trees: dict[str, Path | None]) -> tuple
             for x in results
             if (x["round"], x["threads"], x["tree"], x["pooling"]) == (r["round"], r["threads"], "before", "gsap")
         )
-        ratio = f"{ref['seconds_per_epoch'] / r['seconds_per_epoch']:.1f}x" if r["pooling"] == "gsap" else "-"
+
+        def ratio(key: str, r: dict = r, ref: dict = ref) -> str:
+            return f"{ref[key] / r[key]:.1f}x" if r["pooling"] == "gsap" else "-"
+
         bucket = r["config"]["bucket"] if r["tree"] == "now" else "-"
         lines.append(
             f"| {r['round']} | {r['threads']} | {r['tree']} | {r['pooling']} | {bucket} | "
-            f"{r['seconds_per_epoch']:.2f} | {ratio} |"
+            f"{r['seconds_per_epoch']:.2f} | {ratio('seconds_per_epoch')} | {r['first_epoch_seconds']:.2f} | "
+            f"{ratio('first_epoch_seconds')} |"
         )
     return lines, results
 
@@ -187,7 +202,8 @@ def main() -> None:
     text = head("Training speed: before and now, in one run", command, (time.perf_counter() - t0) / 60)
     text += [
         f"Machine: {machine()}. Graphs: `{args.graphs.name}`, the first {args.graphs_per_epoch} training graphs "
-        f"(and a third as many validation graphs) per epoch, {args.epochs} epochs per cell, batch 32, kmax 100.",
+        f"(and a third as many validation graphs) per epoch, batch 32, kmax 100; s / epoch: the mean of "
+        f"{args.epochs} epochs after the process's first epoch (`first epoch`).",
         "",
         *lines,
     ]
