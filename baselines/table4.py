@@ -22,16 +22,20 @@ import numpy as np
 from vpr.models.train import TABLE2
 from vpr.runtime.files import arrays_digest
 
-#: The paper's Table 4 (AirSim test accuracy %, mean of 10 seeds): GDP, GMP, GAP are global add, max and
-#: average pooling; "semantic and geometric based" is GSAP with the full features.
+#: The paper's Table 4 (AirSim test accuracy %, mean of 10 seeds). Its rows GDP, GMP and GAP are global
+#: add, **mean** and **max** pooling as its section 4.4 defines them ("Global Mean Pooling (GMP)", "Global
+#: Max Pooling (GAP)"; the reverse of the usual reading of the two abbreviations; a test reads the
+#: definitions from the paper). "Semantic and geometric based" is GSAP with the full features, the paper's
+#: own GSAP form (``gsap-paper``) that it measured.
 PAPER = {
     "gsap": 93.575,
     "add": 91.485,
-    "max": 91.315,
-    "mean": 90.270,
+    "mean": 91.315,
+    "max": 90.270,
     "set2set": 88.570,
     "gsap semantic": 87.630,
     "gsap geometric": 90.063,
+    "gsap-paper": 93.575,
 }
 
 #: Table 2's search ranges for the learning rate and the hidden size, every pair.

@@ -76,7 +76,6 @@ from vpr.baselines.table4 import (
     search_done,
     search_row,
     search_table_row,
-    searched_runs,
 )
 from vpr.runtime.readers.cli import comma_values
 
@@ -345,9 +344,7 @@ def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace
         "|---|---|---|---|---|---|---|---|---|",
     ]
     curves = {}
-    for r in rows:
-        if not searched_runs(results, search_row(r), args.search_epochs):
-            continue
+    for r in rows:  # every row, those not started too (a partial table says what is still to come)
         lines.append(search_table_row(results, r, args.search_epochs, args.epochs))
         if search_done(results, r, args.search_epochs):  # the pair is chosen: Figure 8 draws its seed 0
             runs = chosen_runs(results, r, args.search_epochs, args.epochs)

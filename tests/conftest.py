@@ -62,6 +62,15 @@ def shared_dir() -> Path:
 
 
 @pytest.fixture
+def paper_text() -> str:
+    """The paper's text (shared/paper), or a skip where it is not available."""
+    path = shared_dir() / "paper" / "gsap-vpr-remote-sensing-2021.txt"
+    if not path.is_file():
+        pytest.skip(f"the paper's text is not available at {path} (set VPR_SHARED to the shared folder)")
+    return path.read_text()
+
+
+@pytest.fixture
 def synthia_label_file() -> Path:
     path = shared_dir() / "fixtures" / "synthia" / SYNTHIA_LABELS
     if not path.is_file():

@@ -3,9 +3,12 @@ its seeds when the searched runs had a smaller budget, and the table's cells; on
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from vpr.baselines.table4 import (
+    PAPER,
     SEARCH,
     best_pair,
     chosen_runs,
@@ -150,3 +153,20 @@ def test_a_row_has_no_pair_and_no_seeds_until_its_whole_search_is_in():
     line = search_table_row(whole, "gsap", 20, 100)  # seed 0 is the searched run that stopped early
     assert line == f"| gsap | {best[0]:g} | {best[1]} | 3 | 3 | 92.0 +- 2.0 | 93.575 | 93.3 +- 2.9 | 12 of 12 |"
     assert search_table_row(part, "gsap semantic", 20, 100).endswith(f"| 1 of {len(SEARCH)} (as gsap) |")
+    # a row not started yet has its line too, with the paper's figure
+    line = search_table_row(part, "set2set", 20, 100)
+    assert line == f"| set2set | - | - | 0 | 0 | - | 88.57 | - | 0 of {len(SEARCH)} |"
+
+
+def test_the_papers_figures_are_its_table_4_under_its_own_definitions_of_the_pooling_names(paper_text):
+    """The paper names global mean pooling GMP and global max pooling GAP (section 4.4), the reverse of the
+    usual reading; each pooling row must carry the figure of the row the paper defines as that pooling."""
+    text = paper_text
+    defined = dict(re.findall(r"Global (Add|Mean|Max) Pooling \((G[A-Z]P)\)", text))
+    assert defined == {"Add": "GDP", "Mean": "GMP", "Max": "GAP"}
+    figures = {name: float(value) for name, value in re.findall(r"^(GDP|GMP|GAP|Set2Set) (\d+\.\d+) ±", text, re.M)}
+    expected = {row: figures[defined[row.capitalize()]] for row in ("add", "mean", "max")}
+    assert {row: PAPER[row] for row in expected} == expected
+    assert PAPER["set2set"] == figures["Set2Set"]
+    gsap = float(re.search(r"^Our GSAP (\d+\.\d+) ±", text, re.M).group(1))
+    assert PAPER["gsap"] == PAPER["gsap-paper"] == gsap
