@@ -60,20 +60,32 @@ def publish(text: str, out: Path | None = None, doc: object = None, indent: int 
     print(text)
 
 
-def plot_per_epoch(curves: dict[str, list[float]], path: Path, ylabel: str) -> Path:
-    """One line per name of a value per epoch (epochs from 1), as a PNG at ``path``; returns ``path``."""
+def plot_per_epoch(curves: dict[str, list[float]], path: Path, ylabel: str, zoom_from: int | None = None) -> Path:
+    """One line per name of a value per epoch (epochs from 1), as a PNG at ``path``; returns ``path``.
+
+    With ``zoom_from``, a second panel beside the first enlarges the epochs from ``zoom_from`` on, its value
+    axis fitted to them (as the paper's Figure 8 does: curves that end close together told apart)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name, values in curves.items():
-        ax.plot(range(1, len(values) + 1), values, label=name)
-    ax.set_xlabel("epoch")
-    ax.set_ylabel(ylabel)
+    tails = [v for values in curves.values() for v in values[zoom_from - 1 :]] if zoom_from else []
+    fig, axes = plt.subplots(1, 2 if tails else 1, figsize=(11 if tails else 6, 4), squeeze=False)
+    for ax in axes[0]:
+        for name, values in curves.items():
+            ax.plot(range(1, len(values) + 1), values, label=name)
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(ylabel)
+    if tails:
+        low, high = min(tails), max(tails)
+        pad = 0.05 * (high - low) or 0.5
+        zoom = axes[0][1]
+        zoom.set_xlim(zoom_from, max(len(values) for values in curves.values()))
+        zoom.set_ylim(low - pad, high + pad)
+        zoom.set_title(f"epochs {zoom_from} on, enlarged")
     if curves:
-        ax.legend()
+        axes[0][0].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100, metadata={"Software": None})
     plt.close(fig)
