@@ -60,8 +60,16 @@ def publish(text: str, out: Path | None = None, doc: object = None, indent: int 
     print(text)
 
 
-def plot_per_epoch(curves: dict[str, list[float]], path: Path, ylabel: str, zoom_from: int | None = None) -> Path:
+def plot_per_epoch(
+    curves: dict[str, list[float]],
+    path: Path,
+    ylabel: str,
+    zoom_from: int | None = None,
+    colors: dict[str, str] | None = None,
+) -> Path:
     """One line per name of a value per epoch (epochs from 1), as a PNG at ``path``; returns ``path``.
+    ``colors`` gives names their colours (so that figures of some of the names agree), else matplotlib's
+    cycle in order.
 
     With ``zoom_from``, a second panel beside the first enlarges the epochs from ``zoom_from`` on, its value
     axis fitted to them (as the paper's Figure 8 does: curves that end close together told apart)."""
@@ -74,7 +82,7 @@ def plot_per_epoch(curves: dict[str, list[float]], path: Path, ylabel: str, zoom
     fig, axes = plt.subplots(1, 2 if tails else 1, figsize=(11 if tails else 6, 4), squeeze=False)
     for ax in axes[0]:
         for name, values in curves.items():
-            ax.plot(range(1, len(values) + 1), values, label=name)
+            ax.plot(range(1, len(values) + 1), values, label=name, color=(colors or {}).get(name))
         ax.set_xlabel("epoch")
         ax.set_ylabel(ylabel)
     if tails:

@@ -352,7 +352,8 @@ def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace
     _save(args, lines, results)
     figure8 = {r: [100 * a for a in c] for r, c in curves.items() if r in POOLING_ROWS and c and c[0] is not None}
     # the paper's Figure 8: the whole curves, and beside them the epochs after the steep start enlarged
-    plot_per_epoch(figure8, args.out.parent / f"{args.out.name}-figure8.png", "training accuracy %", zoom_from=10)
+    colors = {r: f"C{i}" for i, r in enumerate(POOLING_ROWS)}  # a pooling's colour in every partial figure too
+    plot_per_epoch(figure8, args.out.parent / f"{args.out.name}-figure8.png", "training accuracy %", 10, colors)
 
 
 def _save(args: argparse.Namespace, lines: list[str], results: list[dict]) -> None:

@@ -20,3 +20,17 @@ def test_an_enlarged_tail_is_a_second_panel_and_curves_too_short_for_it_keep_one
     right = two[:, 600:].astype(int)
     rows = (abs(right[..., 0] - right[..., 2]) > 60).any(axis=1).nonzero()[0]
     assert rows.max() - rows.min() > 0.5 * two.shape[0]
+
+
+def test_a_name_keeps_its_colour_in_a_figure_of_fewer_names(tmp_path):
+    # matplotlib's C3 is (214, 39, 40): "max" drawn in it though it is the second curve (C1 is orange)
+    curves = {"gsap": [10.0, 50.0, 90.0], "max": [5.0, 30.0, 80.0]}
+    img = cv2.imread(str(plot_per_epoch(curves, tmp_path / "f.png", "%", colors={"gsap": "C0", "max": "C3"})))
+    plain = cv2.imread(str(plot_per_epoch(curves, tmp_path / "g.png", "%")))
+
+    def has(image, bgr):
+        return bool((abs(image.astype(int) - bgr).sum(axis=-1) < 30).any())
+
+    red, orange = (40, 39, 214), (14, 127, 255)
+    assert has(img, red) and not has(img, orange)
+    assert has(plain, orange) and not has(plain, red)
