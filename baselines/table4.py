@@ -38,6 +38,11 @@ PAPER = {
     "gsap-paper": 93.575,
 }
 
+#: A seed's run that reaches the epoch budget before early stopping has not converged: it is trained again
+#: with this many times the budget, and that run is the seed's. The learning rate is constant and the run
+#: seeded, so the longer run's first epochs are the capped run's: it is the same run, let go on.
+EXTENSION = 2
+
 #: Table 2's search ranges for the learning rate and the hidden size, every pair.
 SEARCH = [(lr, hidden) for lr in TABLE2["lr"] for hidden in TABLE2["hidden"]]
 
@@ -157,14 +162,29 @@ def full_seed0(results: list[dict], row: str, pair: tuple[float, int], search_ep
 
 
 def chosen_runs(results: list[dict], row: str, search_epochs: int, epochs: int) -> list[dict]:
-    """The runs that are the row's seeds, by seed: its chosen pair's runs of ``epochs``, and the searched
-    seed-0 run where it stands for the full run (``full_seed0``)."""
+    """The runs that are the row's seeds, by seed: its chosen pair's runs of ``epochs`` (of
+    ``EXTENSION * epochs`` where a seed has one: it replaces the capped run, ``capped_seeds``), and the
+    searched seed-0 run where it stands for the full run (``full_seed0``)."""
     pair = best_pair(results, row, search_epochs)
-    runs = [x for x in results if x["name"] == row and (x["lr"], x["hidden"]) == pair and x["budget"] == epochs]
+    by_seed: dict[int, dict] = {}
+    for budget in (epochs, EXTENSION * epochs):  # a seed's longer run, where it has one, is its run
+        for x in results:
+            if x["name"] == row and (x["lr"], x["hidden"]) == pair and x["budget"] == budget:
+                by_seed[x["seed"]] = x
     first = full_seed0(results, row, pair, search_epochs, epochs)
-    if first is not None and not any(x["seed"] == 0 for x in runs):
-        runs.append(first)
-    return sorted(runs, key=lambda x: x["seed"])
+    if first is not None and 0 not in by_seed:
+        by_seed[0] = first
+    return [by_seed[seed] for seed in sorted(by_seed)]
+
+
+def capped_seeds(results: list[dict], row: str, search_epochs: int, epochs: int) -> list[int]:
+    """The row's seeds whose run reached its budget of ``epochs`` before early stopping (not converged):
+    each is trained again with ``EXTENSION * epochs``, and that run is the seed's (``chosen_runs``)."""
+    return [
+        x["seed"]
+        for x in chosen_runs(results, row, search_epochs, epochs)
+        if x["budget"] == epochs and not x["converged"]
+    ]
 
 
 def search_table_row(results: list[dict], row: str, search_epochs: int, epochs: int) -> str:

@@ -33,15 +33,18 @@ condition, the mixed set cut 6:2:2, 10 seeds) with ``--search``: every row first
 each learning rate and hidden size of Table 2's ranges and keeps a pair by the one-standard-error rule
 (the smallest hidden size among the pairs within one binomial standard error of the best validation
 accuracy, ``vpr.baselines.table4.best_pair``), then trains its seeds with that pair; runs go on until
-early stopping (``--patience`` epochs without a better validation accuracy; a run that reaches
-``--epochs`` first is counted as not converged). ``--search-epochs N`` gives the searched runs a smaller
-budget of at most N epochs (same patience); the learning rate is constant, so such a run is the first N
-epochs of the full run of its pair and seed, and one that stopped early is that run, counted as the
-row's seed 0. The rows ``gsap semantic`` and ``gsap geometric`` differ from ``gsap`` only in their
-features: they take ``gsap``'s pair (``vpr.baselines.table4.SEARCHED_AS``, which says why), and ``gsap``
-is searched for them where it is not listed. The table then has the chosen pair, the converged runs and
-the paper's figure per row, and ``OUT-figure8.png`` draws the training accuracy per epoch of every
-pooling (seed 0), as the paper's Figure 8:
+early stopping (``--patience`` epochs without a better validation accuracy). A seed's run that reaches
+``--epochs`` first has not converged: once every row's seeds are in, it is trained again with twice the
+budget (``vpr.baselines.table4.EXTENSION``; the same run let go on: the learning rate is constant), and
+that run is the seed's; one that reaches that budget too is counted as not converged.
+``--search-epochs N`` gives the searched runs a smaller budget of at most N epochs (same patience); the
+learning rate is constant, so such a run is the first N epochs of the full run of its pair and seed, and
+one that stopped early is that run, counted as the row's seed 0. The rows ``gsap semantic`` and ``gsap
+geometric`` differ from ``gsap`` only in their features: they take ``gsap``'s pair
+(``vpr.baselines.table4.SEARCHED_AS``, which says why), and ``gsap`` is searched for them where it is not
+listed. The table then has the chosen pair, the converged runs and the paper's figure per row, and
+``OUT-figure8.png`` draws the training accuracy per epoch of every pooling (seed 0), as the paper's
+Figure 8:
 
     .venv/bin/vpr-sim --preset airsim --out data/airsim
     .venv/bin/vpr-graphs data/airsim --out data/airsim-graphs.npz
@@ -64,8 +67,10 @@ from typing import NamedTuple
 
 from vpr.baselines.report import plot_per_epoch
 from vpr.baselines.table4 import (
+    EXTENSION,
     SEARCH,
     best_pair,
+    capped_seeds,
     chosen_runs,
     dataset_digest,
     fmt,
@@ -127,6 +132,7 @@ class Job(NamedTuple):
     setting: str
     search: bool
     digest: str
+    longer: bool = False  # a capped seed trained again on EXTENSION times the budget (capped_seeds)
 
     def configs(self) -> tuple[object, object]:
         """The run's training and split configuration."""
@@ -147,6 +153,7 @@ def _run(job: Job) -> dict:
     cfg, split_cfg = job.configs()
     tag = "".join(f"-{k}{job.overrides[k]:g}" for k in ("lr", "hidden") if k in job.overrides)  # a searched pair
     tag += f"-search{job.epochs}" if job.search else ""  # a searched run on a smaller budget than the seeds'
+    tag += f"-epochs{job.epochs}" if job.longer else ""  # beside the capped run it goes on from
     run_dir = Path(job.out) / f"{job.row.replace(' ', '-')}-{job.setting}{tag}-s{job.seed}"
     t0 = time.perf_counter()
     ckpt = run_dir / "checkpoint.pt"
@@ -220,11 +227,20 @@ def main() -> None:
     if not 1 <= args.search_epochs <= args.epochs:
         ap.error(f"--search-epochs must be between 1 and --epochs ({args.epochs}), got {args.search_epochs}")
 
-    def job(row: str, seed: int, setting: str, pair: tuple[float, int] | None = None, search: bool = False) -> Job:
+    def job(
+        row: str,
+        seed: int,
+        setting: str,
+        pair: tuple[float, int] | None = None,
+        search: bool = False,
+        longer: bool = False,
+    ) -> Job:
         overrides = ROWS[row] | ({"lr": pair[0], "hidden": pair[1]} if pair else {})
         small = search and args.search_epochs < args.epochs
-        epochs = args.search_epochs if small else args.epochs
-        return Job(row, overrides, seed, str(args.graphs), str(runs_dir), epochs, args.patience, setting, small, digest)
+        epochs = args.search_epochs if small else EXTENSION * args.epochs if longer else args.epochs
+        return Job(
+            row, overrides, seed, str(args.graphs), str(runs_dir), epochs, args.patience, setting, small, digest, longer
+        )
 
     digest = dataset_digest(args.graphs)
     recorded = args.out.with_suffix(".json")
@@ -272,6 +288,10 @@ def _search(pool: object, job: Callable[..., Job], rows: list[str], results: lis
     rest = seed_jobs([r for r in rows if r not in ready])
     planned = len(results) + len(rest)
     _run_all(pool, rest, results, rows, args, planned)
+    # the seeds that reached the budget before early stopping, again on EXTENSION times the budget
+    capped = [(r, s) for r in rows for s in capped_seeds(results, r, args.search_epochs, args.epochs)]
+    longer = [job(r, s, "mixed", best_pair(results, r, args.search_epochs), longer=True) for r, s in capped]
+    _run_all(pool, longer, results, rows, args, len(results) + len(longer))
 
 
 def _exit_on_sigterm(signum: int, frame: object) -> None:
@@ -338,7 +358,8 @@ def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace
         f"Table 4 on the paper's protocol ({args.graphs.name}, mixed set 6:2:2): lr and hidden size chosen on "
         f"validation from Table 2's ranges (seed 0; the smallest hidden size within one standard error of the best "
         f"validation accuracy){budget}, then up to {args.seeds} seeds; at most {args.epochs} "
-        f"epochs, converged = stopped by early stopping (patience {args.patience}) before that; {status}.",
+        f"epochs, converged = stopped by early stopping (patience {args.patience}) before that (a seed that is not is "
+        f"trained again on {EXTENSION * args.epochs} epochs, and that run is the seed's); {status}.",
         "",
         "| row | lr | hidden | seeds | converged | test accuracy % | paper % | Recall@1 % | searched pairs |",
         "|---|---|---|---|---|---|---|---|---|",

@@ -8,9 +8,11 @@ import re
 import pytest
 
 from vpr.baselines.table4 import (
+    EXTENSION,
     PAPER,
     SEARCH,
     best_pair,
+    capped_seeds,
     chosen_runs,
     fmt,
     full_seed0,
@@ -170,3 +172,20 @@ def test_the_papers_figures_are_its_table_4_under_its_own_definitions_of_the_poo
     assert PAPER["set2set"] == figures["Set2Set"]
     gsap = float(re.search(r"^Our GSAP (\d+\.\d+) ±", text, re.M).group(1))
     assert PAPER["gsap"] == PAPER["gsap-paper"] == gsap
+
+
+def test_a_seed_cut_by_the_budget_is_run_again_longer_and_that_run_is_the_seeds():
+    best, rest = SEARCH[0], SEARCH[1:]
+    searched = [run(0, best, 20, 0.9, converged=False)] + [run(0, p, 20, 0.5) for p in rest]
+    seeds = [run(s, best, 100, converged=s != 1, accuracy=0.9, **{"recall@1": 0.9}) for s in range(3)]
+    assert capped_seeds(searched + seeds, "gsap", 20, 100) == [1]
+    longer = run(1, best, EXTENSION * 100, converged=True, accuracy=0.96, **{"recall@1": 0.9})
+    runs = chosen_runs(searched + seeds + [longer], "gsap", 20, 100)
+    assert [(x["seed"], x["budget"]) for x in runs] == [(0, 100), (1, 200), (2, 100)]
+    assert capped_seeds(searched + seeds + [longer], "gsap", 20, 100) == []
+    line = search_table_row(searched + seeds + [longer], "gsap", 20, 100)
+    assert "| 3 | 3 | 92.0 +- 3.5 |" in line
+    # a longer run that reaches its budget too stays not converged, and is not lengthened again
+    capped = longer | {"converged": False}
+    assert capped_seeds(searched + seeds + [capped], "gsap", 20, 100) == []
+    assert "| 3 | 2 |" in search_table_row(searched + seeds + [capped], "gsap", 20, 100)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vpr.baselines.table4 import SEARCH, best_pair
+from vpr.baselines.table4 import EXTENSION, SEARCH, best_pair
 
 pytestmark = pytest.mark.xdist_group("table4_search")  # one worker makes the search both tests read
 
@@ -69,14 +69,20 @@ def test_a_construction_row_is_searched_as_gsap_and_trains_only_its_seeds(
     assert [r for r in runs if r["name"] == "max"] == first  # another row's recorded runs stay in the file
     assert f"{len(SEARCH)} of {len(SEARCH)} runs read" in out and "0 of 2 runs read" in out
     pair = best_pair(gsap, "gsap", 1)
-    own = sorted((r for r in runs if r["name"] == "gsap semantic"), key=lambda r: r["seed"])
-    assert [(r["seed"], r["budget"], r["lr"], r["hidden"], r["reused"]) for r in own] == [
-        (0, 2, *pair, False),
-        (1, 2, *pair, False),
+    own = sorted((r for r in runs if r["name"] == "gsap semantic"), key=lambda r: (r["budget"], r["seed"]))
+    # two epochs never reach early stopping (patience 8): each seed is trained again on twice the budget
+    assert [(r["seed"], r["budget"], r["lr"], r["hidden"], r["reused"], r["converged"]) for r in own] == [
+        (0, 2, *pair, False, False),
+        (1, 2, *pair, False, False),
+        (0, 2 * EXTENSION, *pair, False, False),
+        (1, 2 * EXTENSION, *pair, False, False),
     ]
+    # the longer run is the capped one let go on: its first epochs are the same
+    for short, longer in zip(own[:2], own[2:], strict=True):
+        assert longer["train_accuracy"][:2] == pytest.approx(short["train_accuracy"], abs=1e-6)
     assert all(r["train_config"]["features"] == "semantic" for r in own)
     assert sorted({r["name"] for r in runs}) == ["gsap", "gsap semantic", "max"]
-    assert len(runs) == len(SEARCH) + 2 + len(first)
+    assert len(runs) == len(SEARCH) + 4 + len(first)
     table = (tmp_path / "t4.md").read_text()
     assert f"| gsap semantic | {pair[0]:g} | {pair[1]} | 2 |" in table
     assert f"| {len(SEARCH)} of {len(SEARCH)} (as gsap) |" in table and "complete" in table
