@@ -5,10 +5,11 @@ and the accuracy runs of the two sides, the same code and seed, give the same fi
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
-from tests.conftest import REPO
+REPO = Path(__file__).resolve().parents[2]  # this checkout, the --before of the test
 
 
 def test_the_same_checkout_on_both_sides_times_every_cell_and_trains_to_the_same_accuracy(
