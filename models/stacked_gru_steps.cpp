@@ -9,10 +9,13 @@
 // Every tensor is float32 and contiguous (checked).
 #include <torch/extension.h>
 
+#include <algorithm>
 #include <cmath>
 #include <utility>
 
 namespace {
+
+constexpr float SIGMOID_FLOOR = 80.0f;  // sigmoid(-80) = 1.8e-35; exp(80) = 5.5e34 is finite
 
 void check(const at::Tensor& t, const char* name) {
   TORCH_CHECK(t.scalar_type() == at::kFloat && t.is_contiguous(), name, " must be contiguous float32");
@@ -42,8 +45,11 @@ void forward_steps(at::Tensor g, const at::Tensor& gi_n, const at::Tensor& tail_
       float* __restrict gr = pg + (t * R + r) * G;
       float* __restrict nr = pn + (t * R + r) * H;
       const float* __restrict xn = in_n + r * H;
-      // one operation per loop, so that each vectorises (exp and tanh included, with -ffast-math)
-      for (int64_t j = 0; j < 2 * H; ++j) gr[j] = 1.0f / (1.0f + std::exp(-gr[j]));  // r, z
+      // one operation per loop, so that each vectorises (exp and tanh included, with -ffast-math).
+      // The sigmoid's argument is clamped at -SIGMOID_FLOOR: below -88 exp(-x) is inf, and -ffast-math's
+      // division by 1 + inf is NaN, not 0 (the whole network then NaN: the paper's raw GSAP scores reach
+      // that in the first batch); there the sigmoid is below 2e-35 either way.
+      for (int64_t j = 0; j < 2 * H; ++j) gr[j] = 1.0f / (1.0f + std::exp(-std::max(gr[j], -SIGMOID_FLOOR)));  // r, z
       for (int64_t j = 0; j < H; ++j) nr[j] = xn[j] + gr[j] * gr[2 * H + j];
       for (int64_t j = 0; j < H; ++j) nr[j] = std::tanh(nr[j]);
       for (int64_t j = 0; j < H; ++j) h1[j] = nr[j] + gr[H + j] * (h[j] - nr[j]);  // (1 - z) n + z h

@@ -75,6 +75,26 @@ def test_gsap_sized_gates_and_saturated_inputs_match(compiled):
         torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("compiled", LOOPS)
+@pytest.mark.parametrize("scale", [100.0, 1000.0])
+def test_inputs_far_past_saturation_give_nn_grus_numbers_not_nan(compiled, scale):
+    """The paper's raw GSAP scores (``scores="raw"``) scale node features by hundreds from the first batch:
+    gate arguments below -88, where ``exp(-x)`` overflows. Compiled with -ffast-math, ``1 / (1 + inf)``
+    was NaN there (and the whole network with it); the sigmoid must give its ~0, as ``nn.GRU`` does."""
+    torch.manual_seed(4)
+    grus = [torch.nn.GRU(16, 32, batch_first=True) for _ in range(3)]
+    xs = [(torch.randn(8, 12, 16) * scale).requires_grad_() for _ in range(3)]
+    ref, got = _reference(grus, xs, 20), stacked_gru(grus, xs, 20, compiled=compiled)
+    assert torch.isfinite(got).all()
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+    weights = torch.randn_like(ref)
+    params = [p for g in grus for p in g.parameters()]
+    expected, grads = (torch.autograd.grad((out * weights).sum(), xs + params) for out in (ref, got))
+    for r, g in zip(expected, grads, strict=True):
+        assert torch.isfinite(g).all()
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-4 * max(1.0, float(r.abs().max())))
+
+
 def test_by_default_the_compiled_loops_run_where_they_are_built():
     torch.manual_seed(3)
     grus = [torch.nn.GRU(3, 2, batch_first=True)]
