@@ -1,12 +1,14 @@
 """Which runs of ``bench/table4.py`` count where (its docstring has the protocol): the paper's figures,
 the searched pairs, the chosen pair of a row and the runs that are its seeds, and the table's rows.
 
-A run is the dict ``bench/table4.py`` writes per training run: ``name`` (the row), ``seed``, ``setting``,
-``lr``, ``hidden``, ``budget`` (its epoch limit), ``converged`` (stopped by early stopping before the
-budget), ``val_accuracy`` (the best epoch's), ``val_graphs`` (the validation set's size), ``accuracy``
-(test) and more; ``train_config``, ``split_config`` (``asdict`` of the run's configs) and ``graphs`` (the
-graph file's ``dataset_digest``) say which run it is, so that a run in a committed results file is not
-trained again on another machine (``recorded_run``).
+A run is the dict ``bench/table4.py`` writes per training run: ``name`` (the row), ``seed``,
+``setting``, ``lr``, ``hidden``, ``budget`` (its epoch limit), ``converged`` (stopped by early stopping
+before the budget), ``diverged`` (stopped where its training loss went NaN or inf: not converged, and
+not trained again on a longer budget; absent in runs recorded before it existed), ``val_accuracy`` (the
+best epoch's), ``val_graphs`` (the validation set's size), ``accuracy`` (test) and more;
+``train_config``, ``split_config`` (``asdict`` of the run's configs) and ``graphs`` (the graph file's
+``dataset_digest``) say which run it is, so that a run in a committed results file is not trained again
+on another machine (``recorded_run``).
 """
 
 from __future__ import annotations
@@ -178,12 +180,13 @@ def chosen_runs(results: list[dict], row: str, search_epochs: int, epochs: int) 
 
 
 def capped_seeds(results: list[dict], row: str, search_epochs: int, epochs: int) -> list[int]:
-    """The row's seeds whose run reached its budget of ``epochs`` before early stopping (not converged):
-    each is trained again with ``EXTENSION * epochs``, and that run is the seed's (``chosen_runs``)."""
+    """The row's seeds whose run reached its budget of ``epochs`` before early stopping (not converged, and
+    not diverged): each is trained again with ``EXTENSION * epochs``, and that run is the seed's
+    (``chosen_runs``)."""
     return [
         x["seed"]
         for x in chosen_runs(results, row, search_epochs, epochs)
-        if x["budget"] == epochs and not x["converged"]
+        if x["budget"] == epochs and not x["converged"] and not x.get("diverged", False)
     ]
 
 

@@ -171,7 +171,9 @@ def _run(job: Job) -> dict:
         "hidden": cfg.hidden,
         "val_accuracy": max(h["val_accuracy"] for h in history),
         "val_graphs": m["sizes"]["val"],
-        "converged": m["epochs_run"] < job.epochs,
+        # stopped by early stopping before the budget; a run whose loss went NaN stops too, and has not
+        "converged": m["epochs_run"] < job.epochs and not m.get("diverged", False),
+        "diverged": m.get("diverged", False),
         "budget": job.epochs,
         "train_accuracy": [h.get("train_accuracy") for h in history],
         "seed": job.seed,

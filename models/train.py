@@ -293,6 +293,7 @@ def train(
     metrics |= {
         "best_epoch": best_epoch,
         "epochs_run": len(epochs),
+        "diverged": any(h.get("diverged", False) for h in epochs),
         "seconds": history[-1]["seconds"] + time.perf_counter() - t0,  # training (any earlier part too) and the test
         "chance": 1.0 / mcfg.num_classes,
         "sizes": {k: len(v) for k, v in sets.items()},
@@ -427,6 +428,16 @@ class _Run:
         self.history, self.best, self.best_state = saved["history"], saved["best"], saved["best_state"]
         self.best_epoch, self.before = saved["best_epoch"], saved["seconds"]
 
+    def keep_best(self, start_state: dict[str, torch.Tensor]) -> int:
+        """Leave the network with its best epoch's weights and return that epoch; where there is none (the
+        run diverged in its first epoch), with ``start_state``, and -1."""
+        if self.best_state is None:
+            assert self.history and self.history[-1].get("diverged")
+            self.net.load_state_dict(start_state)
+            return -1
+        self.net.load_state_dict(self.best_state)
+        return self.best_epoch
+
     def train_epoch(
         self, data: PaddedSet, cfg: TrainConfig, metric: list[int], turn: TurnColumns
     ) -> tuple[float, float]:
@@ -466,6 +477,11 @@ def fit(
     averaging a last entry ``{"swa_epochs": n, "val_accuracy": ..., "seconds": ...}`` for the averaged
     weights) and the best epoch.
 
+    A run whose mean training loss is not finite (NaN or inf: it diverged, and its weights with it) stops
+    at that epoch, whose entry says ``"diverged": True``; the network is left with the best epoch before
+    it, or with the weights it started from (best epoch -1) where there is none. Nothing later could do
+    better: the weights stay NaN.
+
     With ``state``, the state after each epoch that does not stop the run is written there, and a state
     already there of the same network, options and sets is gone on from: the same result as a run not
     interrupted (the random generators are restored with the weights), ``seconds`` counting the earlier
@@ -485,6 +501,7 @@ def fit(
         if (saved := _read_state(state, key)) is not None:
             run.restore(saved)
     history, start = run.history, len(run.history)
+    start_state = {k: v.clone() for k, v in net.state_dict().items()}  # what a run diverged at once is left with
     bar = tqdm(
         range(start, cfg.epochs), initial=start, total=cfg.epochs, desc="training", unit="epoch", disable=not progress
     )
@@ -495,6 +512,9 @@ def fit(
         record = {"epoch": epoch, "loss": loss, "train_accuracy": train_acc, "val_accuracy": val_acc}
         history.append(record | {"seconds": run.before + time.perf_counter() - t0})
         bar.set_postfix(loss=f"{loss:.3f}", val=f"{val_acc:.3f}")
+        if not math.isfinite(loss):  # diverged: this epoch's weights are never the best, and the run ends
+            history[-1]["diverged"] = True
+            break
         if cfg.swa_epochs:
             run.recent.append({k: v.detach().clone() for k, v in net.state_dict().items()})
         if val_acc > run.best:
@@ -515,9 +535,7 @@ def fit(
             {"swa_epochs": len(run.recent), "val_accuracy": val_acc, "seconds": run.before + time.perf_counter() - t0}
         )
         return history, run.best_epoch
-    assert run.best_state is not None
-    net.load_state_dict(run.best_state)
-    return history, run.best_epoch
+    return history, run.keep_best(start_state)
 
 
 def _accuracy(net: GraphVPRNet, data: PaddedSet) -> float:
@@ -604,8 +622,16 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         p.error(str(exc))
     m = read_checkpoint(ckpt)["metrics"]
-    keys = ("test_accuracy", "recall@1", "recall@5", "chance", "best_epoch", "epochs_run", "seconds")
+    keys = ("test_accuracy", "recall@1", "recall@5", "chance", "best_epoch", "epochs_run", "diverged", "seconds")
     print(json.dumps({"checkpoint": str(ckpt), **{k: m[k] for k in keys}}))
+    if m["diverged"]:
+        kept = f"epoch {m['best_epoch']}'s weights" if m["best_epoch"] >= 0 else "the initial weights"
+        print(
+            f"vpr-train: training diverged in epoch {m['epochs_run'] - 1} (the loss is not finite); the checkpoint "
+            f"holds {kept}. A smaller --lr (this run: {cfg.lr:g}) or --gsap-scores bounded may train.",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

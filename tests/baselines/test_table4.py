@@ -189,3 +189,12 @@ def test_a_seed_cut_by_the_budget_is_run_again_longer_and_that_run_is_the_seeds(
     capped = longer | {"converged": False}
     assert capped_seeds(searched + seeds + [capped], "gsap", 20, 100) == []
     assert "| 3 | 2 |" in search_table_row(searched + seeds + [capped], "gsap", 20, 100)
+
+
+def test_a_seed_that_diverged_is_not_converged_and_not_run_again_longer():
+    best, rest = SEARCH[0], SEARCH[1:]
+    searched = [run(0, best, 20, 0.9, converged=False)] + [run(0, p, 20, 0.5) for p in rest]
+    seeds = [run(s, best, 100, **{"recall@1": 0.9}) for s in range(2)]
+    seeds.append(run(2, best, 100, converged=False, diverged=True, accuracy=0.01, **{"recall@1": 0.01}))
+    assert capped_seeds(searched + seeds, "gsap", 20, 100) == []  # the same seeded run would diverge again
+    assert "| 3 | 2 |" in search_table_row(searched + seeds, "gsap", 20, 100)  # three seeds, two converged

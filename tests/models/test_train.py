@@ -388,3 +388,44 @@ def test_cli_trains_on_one_world_of_two_label_sources(tiny_dense_graphs, tmp_pat
     assert c["model_config"]["num_classes"] == 4 and c["metrics"]["sizes"]["train"] % 2 == 0
     gd = GraphDataset.load(tiny_dense_graphs)
     assert sum(c["metrics"]["sizes"].values()) == 2 * len(gd)
+
+
+def _diverging_at(monkeypatch, epoch: int) -> None:
+    """``train_epoch`` as it is until ``epoch``, then a divergence: the weights NaN and the loss with them."""
+    original = train_module._Run.train_epoch
+
+    def train_epoch(self, *args):
+        loss, accuracy = original(self, *args)
+        if len(self.history) == epoch:
+            with torch.no_grad():
+                for p in self.net.parameters():
+                    p.fill_(float("nan"))
+            return float("nan"), accuracy
+        return loss, accuracy
+
+    monkeypatch.setattr(train_module._Run, "train_epoch", train_epoch)
+
+
+@pytest.mark.parametrize("epoch", [0, 2])
+def test_a_run_that_diverges_stops_there_keeps_finite_weights_and_says_so(
+    tiny_dense_graphs, tmp_path, monkeypatch, capsys, epoch
+):
+    cfg = ["--kmax", "50", "--hidden", "32", "--epochs", "6"]
+    _diverging_at(monkeypatch, epoch)
+    assert main([str(tiny_dense_graphs), "--out", str(tmp_path / "r"), *cfg, "--patience", "6", "--quiet"]) == 1
+    out, err = capsys.readouterr()
+    assert f"diverged in epoch {epoch}" in err and "--lr" in err
+    assert json.loads(out)["diverged"] is True
+    c = torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)
+    m = c["metrics"]
+    assert m["epochs_run"] == epoch + 1  # no epoch after the divergence
+    assert 0 <= m["best_epoch"] < epoch if epoch else m["best_epoch"] == -1  # the best epoch before it, or none
+    assert all(torch.isfinite(v).all() for v in c["state_dict"].values())
+    history = json.loads((tmp_path / "r" / "metrics.json").read_text())["history"]
+    assert history[-1]["diverged"] and not any(h.get("diverged") for h in history[:-1])
+
+
+def test_a_run_that_does_not_diverge_says_so(tiny_dense_graphs, tmp_path):
+    cfg = TrainConfig(kmax=50, hidden=32, epochs=2, patience=2, pooling="mean")
+    ckpt = train(tiny_dense_graphs, tmp_path / "r", cfg, progress=False)
+    assert read_checkpoint(ckpt)["metrics"]["diverged"] is False
