@@ -165,15 +165,16 @@ def _run(job: Job) -> dict:
         saved = torch.load(ckpt, weights_only=False)
     m = saved["metrics"]
     history = json.loads((Path(ckpt).parent / "metrics.json").read_text())["history"]
+    diverged = m.get("diverged", False)  # absent in runs trained before it was recorded
     row = {
         "name": job.row,
         "lr": cfg.lr,
         "hidden": cfg.hidden,
         "val_accuracy": max(h["val_accuracy"] for h in history),
         "val_graphs": m["sizes"]["val"],
-        # stopped by early stopping before the budget; a run whose loss went NaN stops too, and has not
-        "converged": m["epochs_run"] < job.epochs and not m.get("diverged", False),
-        "diverged": m.get("diverged", False),
+        # stopped by early stopping before the budget (a diverged run stops early too, but has not converged)
+        "converged": m["epochs_run"] < job.epochs and not diverged,
+        "diverged": diverged,
         "budget": job.epochs,
         "train_accuracy": [h.get("train_accuracy") for h in history],
         "seed": job.seed,

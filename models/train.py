@@ -393,9 +393,13 @@ class _Run:
     recent: deque[dict[str, torch.Tensor]]  # the last epochs' weights, for averaging (swa_epochs)
     history: list[dict[str, float]] = field(default_factory=list)
     best: float = -1.0
-    best_state: dict[str, torch.Tensor] | None = None
-    best_epoch: int = 0
+    # before any epoch, the initial weights (epoch -1): what a run that diverges in its first is left with
+    best_state: dict[str, torch.Tensor] = field(init=False)
+    best_epoch: int = -1
     before: float = 0.0  # seconds of training in the processes before this one
+
+    def __post_init__(self) -> None:
+        self.best_state = {k: v.clone() for k, v in self.net.state_dict().items()}
 
     def doc(self, key: dict, seconds: float) -> dict:
         """The state after an epoch, as a dict of tensors and plain values (``read_checkpoint`` reads it)."""
@@ -427,16 +431,6 @@ class _Run:
         self.recent.extend(saved["recent"])
         self.history, self.best, self.best_state = saved["history"], saved["best"], saved["best_state"]
         self.best_epoch, self.before = saved["best_epoch"], saved["seconds"]
-
-    def keep_best(self, start_state: dict[str, torch.Tensor]) -> int:
-        """Leave the network with its best epoch's weights and return that epoch; where there is none (the
-        run diverged in its first epoch), with ``start_state``, and -1."""
-        if self.best_state is None:
-            assert self.history and self.history[-1].get("diverged")
-            self.net.load_state_dict(start_state)
-            return -1
-        self.net.load_state_dict(self.best_state)
-        return self.best_epoch
 
     def train_epoch(
         self, data: PaddedSet, cfg: TrainConfig, metric: list[int], turn: TurnColumns
@@ -501,7 +495,6 @@ def fit(
         if (saved := _read_state(state, key)) is not None:
             run.restore(saved)
     history, start = run.history, len(run.history)
-    start_state = {k: v.clone() for k, v in net.state_dict().items()}  # what a run diverged at once is left with
     bar = tqdm(
         range(start, cfg.epochs), initial=start, total=cfg.epochs, desc="training", unit="epoch", disable=not progress
     )
@@ -535,7 +528,8 @@ def fit(
             {"swa_epochs": len(run.recent), "val_accuracy": val_acc, "seconds": run.before + time.perf_counter() - t0}
         )
         return history, run.best_epoch
-    return history, run.keep_best(start_state)
+    net.load_state_dict(run.best_state)
+    return history, run.best_epoch
 
 
 def _accuracy(net: GraphVPRNet, data: PaddedSet) -> float:
