@@ -43,13 +43,14 @@ one that stopped early is that run, counted as the row's seed 0. The rows ``gsap
 geometric`` differ from ``gsap`` only in their features: they take ``gsap``'s pair
 (``vpr.baselines.table4.SEARCHED_AS``, which says why), and ``gsap`` is searched for them where it is not
 listed. The table then has the chosen pair, the converged runs and the paper's figure per row, and
-``OUT-figure8.png`` draws the training accuracy per epoch of every pooling (seed 0), as the paper's
-Figure 8:
+``--figure8`` (default ``OUT-figure8.png``) draws the training accuracy per epoch of every pooling
+(seed 0), as the paper's Figure 8:
 
     .venv/bin/vpr-sim --preset airsim --out data/airsim
     .venv/bin/vpr-graphs data/airsim --out data/airsim-graphs.npz
     .venv/bin/python bench/table4.py data/airsim-graphs.npz --search --epochs 100 --patience 15 \
-        --rows gsap,add,mean,max,set2set,"gsap semantic","gsap geometric",gsap-paper --out bench/table4_airsim
+        --rows gsap,add,mean,max,set2set,"gsap semantic","gsap geometric",gsap-paper --out bench/table4_airsim \
+        --figure8 bench/figure8.png
 """
 
 from __future__ import annotations
@@ -219,7 +220,11 @@ def main() -> None:
     ap.add_argument(
         "--runs", type=Path, help="folder of the runs' checkpoints, read again on the next call (default: OUT-runs)"
     )
+    ap.add_argument(
+        "--figure8", type=Path, help="PNG of the paper's Figure 8, drawn with --search (default: OUT-figure8.png)"
+    )
     args = ap.parse_args()
+    args.figure8 = args.figure8 or args.out.parent / f"{args.out.name}-figure8.png"
     rows = comma_values([args.rows]) or []
     bad = [r for r in rows if r not in ROWS]
     if bad:
@@ -377,7 +382,7 @@ def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace
     figure8 = {r: [100 * a for a in c] for r, c in curves.items() if r in POOLING_ROWS and c and c[0] is not None}
     # the paper's Figure 8: the whole curves, and beside them the epochs after the steep start enlarged
     colors = {r: f"C{i}" for i, r in enumerate(POOLING_ROWS)}  # a pooling's colour in every partial figure too
-    plot_per_epoch(figure8, args.out.parent / f"{args.out.name}-figure8.png", "training accuracy %", 10, colors)
+    plot_per_epoch(figure8, args.figure8, "training accuracy %", 10, colors)
 
 
 def _save(args: argparse.Namespace, lines: list[str], results: list[dict]) -> None:

@@ -17,10 +17,12 @@ from vpr.baselines.table4 import EXTENSION, SEARCH, best_pair
 pytestmark = pytest.mark.xdist_group("table4_search")  # one worker makes the search both tests read
 
 
-def _call(bench_script, graphs, out: Path, rows: str = "max", runs: Path | None = None) -> tuple[str, list[dict]]:
+def _call(
+    bench_script, graphs, out: Path, rows: str = "max", runs: Path | None = None, *extra: str
+) -> tuple[str, list[dict]]:
     args = [str(graphs), "--search", "--rows", rows, "--seeds", "2", "--epochs", "2", "--search-epochs", "1"]
     runs = runs or out / "r"
-    res = bench_script("table4", *args, "--workers", "2", "--out", str(out / "t4"), "--runs", str(runs))
+    res = bench_script("table4", *args, "--workers", "2", "--out", str(out / "t4"), "--runs", str(runs), *extra)
     assert res.returncode == 0, res.stderr[-2000:]
     return res.stdout, json.loads((out / "t4.json").read_text())
 
@@ -47,7 +49,8 @@ def test_the_search_chooses_a_pair_trains_its_seeds_and_is_read_again_when_its_c
     assert not any(r["reused"] for r in first)
 
     shutil.copy(done / "t4.json", tmp_path / "t4.json")  # another machine: only the results file, no checkpoints
-    out, again = _call(bench_script, tiny_dense_graphs, tmp_path)
+    out, again = _call(bench_script, tiny_dense_graphs, tmp_path, "max", None, "--figure8", str(tmp_path / "f8.png"))
+    assert (tmp_path / "f8.png").stat().st_size > 0 and not (tmp_path / "t4-figure8.png").exists()
     assert f"{len(SEARCH)} of {len(SEARCH)} runs read" in out and "2 of 2 runs read" in out
     assert not (tmp_path / "r").exists() and all(r["reused"] for r in again)  # nothing trained
     keep = ("name", "seed", "lr", "hidden", "budget", "accuracy", "train_accuracy", "train_config", "graphs")
