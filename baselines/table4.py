@@ -192,15 +192,21 @@ def capped_seeds(results: list[dict], row: str, search_epochs: int, epochs: int)
 
 def search_table_row(results: list[dict], row: str, search_epochs: int, epochs: int) -> str:
     """The row's line in the table of the paper's protocol: the chosen pair, its seeds and how many
-    converged, test accuracy and Recall@1 (``fmt``), the paper's figure and how much of the search is
-    in. Until the search is done (``search_done``) the row has no pair and no seeds: ``-``."""
+    converged, test accuracy and Recall@1 (``fmt``), the test accuracy with each test graph's nodes
+    listed in another order where it was measured (the order-sensitive rows: ``shuffled_accuracy``),
+    the paper's figure and how much of the search is in. Until the search is done (``search_done``)
+    the row has no pair and no seeds: ``-``."""
     source, paper = search_row(row), PAPER.get(row, "-")
     search = searched_runs(results, source, search_epochs)
     done = f"{len(search)} of {len(SEARCH)}{f' (as {source})' if source != row else ''}"
     if not search_done(results, row, search_epochs):
-        return f"| {row} | - | - | 0 | 0 | - | {paper} | - | {done} |"
+        return f"| {row} | - | - | 0 | 0 | - | {paper} | - | - | {done} |"
     lr, hidden = best_pair(results, row, search_epochs)
     runs = chosen_runs(results, row, search_epochs, epochs)
     converged = sum(x["converged"] for x in runs)
     accuracy, recall = fmt([x["accuracy"] for x in runs]), fmt([x["recall@1"] for x in runs])
-    return f"| {row} | {lr:g} | {hidden} | {len(runs)} | {converged} | {accuracy} | {paper} | {recall} | {done} |"
+    shuffled = fmt([x["shuffled_accuracy"] for x in runs if "shuffled_accuracy" in x])
+    return (
+        f"| {row} | {lr:g} | {hidden} | {len(runs)} | {converged} | {accuracy} | {paper} | {recall} | {shuffled} "
+        f"| {done} |"
+    )

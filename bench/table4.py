@@ -369,8 +369,9 @@ def _write_search(results: list[dict], rows: list[str], args: argparse.Namespace
         f"epochs, converged = stopped by early stopping (patience {args.patience}) before that (a seed that is not is "
         f"trained again on {EXTENSION * args.epochs} epochs, and that run is the seed's); {status}.",
         "",
-        "| row | lr | hidden | seeds | converged | test accuracy % | paper % | Recall@1 % | searched pairs |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| row | lr | hidden | seeds | converged | test accuracy % | paper % | Recall@1 % "
+        "| test accuracy, nodes shuffled % | searched pairs |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     curves = {}
     for r in rows:  # every row, those not started too (a partial table says what is still to come)

@@ -149,15 +149,19 @@ def test_a_row_has_no_pair_and_no_seeds_until_its_whole_search_is_in():
     # mid-search must not show it as chosen)
     part = [run(0, best, 20, 0.9), run(1, best, 100, **{"recall@1": 0.95})]
     line = search_table_row(part, "gsap", 20, 100)
-    assert line == f"| gsap | - | - | 0 | 0 | - | 93.575 | - | 1 of {len(SEARCH)} |"
+    assert line == f"| gsap | - | - | 0 | 0 | - | 93.575 | - | - | 1 of {len(SEARCH)} |"
     whole = [run(0, best, 20, 0.9, converged=True, **{"recall@1": 0.9})] + [run(0, p, 20, 0.5) for p in rest]
     whole += [run(s, best, 100, accuracy=a, **{"recall@1": 0.95}) for s, a in ((1, 0.92), (2, 0.94))]
     line = search_table_row(whole, "gsap", 20, 100)  # seed 0 is the searched run that stopped early
-    assert line == f"| gsap | {best[0]:g} | {best[1]} | 3 | 3 | 92.0 +- 2.0 | 93.575 | 93.3 +- 2.9 | 12 of 12 |"
+    assert line == f"| gsap | {best[0]:g} | {best[1]} | 3 | 3 | 92.0 +- 2.0 | 93.575 | 93.3 +- 2.9 | - | 12 of 12 |"
     assert search_table_row(part, "gsap semantic", 20, 100).endswith(f"| 1 of {len(SEARCH)} (as gsap) |")
     # a row not started yet has its line too, with the paper's figure
     line = search_table_row(part, "set2set", 20, 100)
-    assert line == f"| set2set | - | - | 0 | 0 | - | 88.57 | - | 0 of {len(SEARCH)} |"
+    assert line == f"| set2set | - | - | 0 | 0 | - | 88.57 | - | - | 0 of {len(SEARCH)} |"
+    # an order-sensitive row has its accuracy with the test graphs' nodes listed in another order
+    paper = [x | {"name": "gsap-paper", "shuffled_accuracy": 0.1 * (x["seed"] + 1)} for x in whole]
+    line = search_table_row(paper, "gsap-paper", 20, 100)
+    assert line.endswith("| 93.3 +- 2.9 | 20.0 +- 10.0 | 12 of 12 |")
 
 
 def test_the_papers_figures_are_its_table_4_under_its_own_definitions_of_the_pooling_names(paper_text):
