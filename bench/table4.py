@@ -42,8 +42,9 @@ learning rate is constant, so such a run is the first N epochs of the full run o
 one that stopped early is that run, counted as the row's seed 0. The rows ``gsap semantic`` and ``gsap
 geometric`` differ from ``gsap`` only in their features: they take ``gsap``'s pair
 (``vpr.baselines.table4.SEARCHED_AS``, which says why), and ``gsap`` is searched for them where it is not
-listed. The table then has the chosen pair, the converged runs and the paper's figure per row, and
-``--figure8`` (default ``OUT-figure8.png``) draws the training accuracy per epoch of every pooling
+listed. The table then has the chosen pair, the converged runs and the paper's figure per row (and for
+the order-sensitive ``gsap-paper`` the test accuracy with every test graph's nodes listed in another
+order), and ``--figure8`` (default ``OUT-figure8.png``) draws the training accuracy per epoch of every pooling
 (seed 0), as the paper's Figure 8:
 
     .venv/bin/vpr-sim --preset airsim --out data/airsim
