@@ -298,7 +298,7 @@ def train(
         "chance": 1.0 / mcfg.num_classes,
         "sizes": {k: len(v) for k, v in sets.items()},
     }
-    if cfg.swa_epochs:  # the weights are the mean of the last epochs' (fit's last history entry)
+    if "swa_epochs" in history[-1]:  # the weights are the mean of the last epochs' (none after a divergence)
         metrics |= {"swa_epochs": history[-1]["swa_epochs"], "swa_val_accuracy": history[-1]["val_accuracy"]}
     out.mkdir(parents=True, exist_ok=True)
     ckpt = {
@@ -473,8 +473,9 @@ def fit(
 
     A run whose mean training loss is not finite (NaN or inf: it diverged, and its weights with it) stops
     at that epoch, whose entry says ``"diverged": True``; the network is left with the best epoch before
-    it, or with the weights it started from (best epoch -1) where there is none. Nothing later could do
-    better: the weights stay NaN.
+    it, or with the weights it started from (best epoch -1) where there is none, and with
+    ``cfg.swa_epochs`` too (nothing is averaged, and the history has no averaging entry). Nothing later
+    could do better: the weights stay NaN.
 
     With ``state``, the state after each epoch that does not stop the run is written there, and a state
     already there of the same network, options and sets is gone on from: the same result as a run not
@@ -518,7 +519,8 @@ def fit(
         if state is not None:  # an epoch that does not stop the run: where a resumed one goes on
             save_checkpoint(run.doc(key, run.before + time.perf_counter() - t0), state)
     bar.close()
-    if cfg.swa_epochs:
+    diverged = bool(history) and history[-1].get("diverged", False)
+    if cfg.swa_epochs and not diverged:  # a diverged run is not averaged: it keeps its best state, as below
         net.load_state_dict(average_states(list(run.recent)))
         # the statistics of the batches as training saw them (augmented), as a run's own running ones are
         train_batches = batches(sets["train"], cfg.batch_size, run.rng, cfg.bucket)

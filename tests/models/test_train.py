@@ -406,11 +406,13 @@ def _diverging_at(monkeypatch, epoch: int) -> None:
     monkeypatch.setattr(train_module._Run, "train_epoch", train_epoch)
 
 
+@pytest.mark.parametrize("swa", [[], ["--swa-epochs", "2"]], ids=["best", "swa"])
 @pytest.mark.parametrize("epoch", [0, 2])
 def test_a_run_that_diverges_stops_there_keeps_finite_weights_and_says_so(
-    tiny_dense_graphs, tmp_path, monkeypatch, capsys, epoch
+    tiny_dense_graphs, tmp_path, monkeypatch, capsys, epoch, swa
 ):
-    cfg = ["--kmax", "50", "--hidden", "32", "--epochs", "6"]
+    # with averaging too: the best epoch's weights, not a mean (none at all when epoch 0 diverged)
+    cfg = ["--kmax", "50", "--hidden", "32", "--epochs", "6", *swa]
     _diverging_at(monkeypatch, epoch)
     assert main([str(tiny_dense_graphs), "--out", str(tmp_path / "r"), *cfg, "--patience", "6", "--quiet"]) == 1
     out, err = capsys.readouterr()
@@ -423,6 +425,7 @@ def test_a_run_that_diverges_stops_there_keeps_finite_weights_and_says_so(
     assert all(torch.isfinite(v).all() for v in c["state_dict"].values())
     history = json.loads((tmp_path / "r" / "metrics.json").read_text())["history"]
     assert history[-1]["diverged"] and not any(h.get("diverged") for h in history[:-1])
+    assert "swa_epochs" not in m and not any("swa_epochs" in h for h in history)
 
 
 def test_a_run_that_does_not_diverge_says_so(tiny_dense_graphs, tmp_path):
