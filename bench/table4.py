@@ -322,7 +322,7 @@ def _run_all(pool: object, jobs: list[Job], results: list[dict], rows: list[str]
         elif not any(same_run(res, r) for r in results):
             results.append(res | {"reused": True})
     print(f"{len(jobs) - len(to_train)} of {len(jobs)} runs read from {args.out.with_suffix('.json')}", flush=True)
-    if len(to_train) < len(jobs):
+    if results:  # the table says what is in and what is planned (the longer runs too) while these train
         _write(results, rows, args, planned)
     for i, res in enumerate(pool.imap_unordered(_run, to_train), 1):
         if not any(same_run(res, r) for r in results):
